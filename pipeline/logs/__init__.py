@@ -53,11 +53,11 @@ def _ensure_builtin() -> None:
     global _BUILTIN_LOADED
     if _BUILTIN_LOADED:
         return
-    _BUILTIN_LOADED = True
     from pipeline.logs import bhuman, folder, mcap, video
 
     # Most specific first; user registrations (via register) go in front of these.
     _READERS.extend([bhuman.READER, mcap.READER, folder.READER, video.READER])
+    _BUILTIN_LOADED = True
 
 
 __all__ = ["LogImage", "LogReader", "ReadReport", "SourceInfo", "decode", "detect", "readers", "register"]

@@ -65,6 +65,9 @@ class ReadReport:
     truncated: bool = False
     dropped_bytes: int = 0
     problems: list[str] = field(default_factory=list)
+    # Images the reader found but could not hand out (impossible size fields, undecodable
+    # messages): one "where: why" line each, counted as corrupt frames by extraction.
+    skipped: list[str] = field(default_factory=list)
 
 
 class LogReader(Protocol):

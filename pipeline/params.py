@@ -1,0 +1,84 @@
+"""Stage settings from ``params.yaml``: one dataclass per stage, checked before any work starts.
+
+DVC tracks each stage's section (``params:`` in ``dvc.yaml``); the CLI reads the same section,
+so what DVC hashes is exactly what the stage uses. Unknown keys and wrong types are reported
+together in one message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+
+import yaml
+
+from pipeline.errors import ParamsError
+
+DEFAULT_PARAMS = Path("params.yaml")
+
+
+def load_section(path: str | Path, section: str) -> dict:
+    """The ``section`` mapping of a params file; an empty mapping when the file has none."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: params file not found (run from the project root or pass --params)") from None
+    except yaml.YAMLError as exc:
+        raise ParamsError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ParamsError(f"{path}: top level must be a mapping of stage sections")
+    value = data.get(section, {})
+    if not isinstance(value, dict):
+        raise ParamsError(f"{path}: section {section!r} must be a mapping, got {type(value).__name__}")
+    return value
+
+
+def _check(value, hint) -> bool:
+    origin = typing.get_origin(hint)
+    if hint is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_check(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if origin is list:
+        (item,) = typing.get_args(hint) or (typing.Any,)
+        return isinstance(value, list) and all(_check(v, item) for v in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def build(cls, values: dict, section: str):
+    """Instantiate the dataclass ``cls`` from ``values``; every problem listed in one error.
+
+    A dataclass may define ``validate(self) -> list[str]`` for range checks.
+    """
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    problems = [f"{section}.{k}: unknown setting (known: {', '.join(sorted(fields))})" for k in values if k not in fields]
+    for name in fields & values.keys():
+        if not _check(values[name], hints[name]):
+            problems.append(f"{section}.{name}: expected {_describe(hints[name])}, got {values[name]!r}")
+    if not problems:
+        obj = cls(**{k: v for k, v in values.items() if k in fields})
+        problems = [f"{section}.{p}" for p in getattr(obj, "validate", lambda: [])()]
+        if not problems:
+            return obj
+    raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+
+
+def _describe(hint) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def stage_config(cls, params_path: str | Path, section: str, overrides: dict | None = None):
+    """Section of ``params_path`` -> ``cls``, with command-line ``overrides`` (None = not given)."""
+    values = dict(load_section(params_path, section))
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return build(cls, values, section)

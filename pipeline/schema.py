@@ -1,0 +1,68 @@
+"""The on-disk schemas that stages pass to each other: defined once, imported everywhere.
+
+Every artifact table is written and read through ``pipeline.store`` with these schemas, so a
+column cannot change meaning or dtype between stages without a test noticing.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pyarrow as pa
+
+# One row per stored camera frame (the frames store's shards). ``image`` holds the pixels
+# losslessly encoded with ``codec`` (see pipeline.imaging.STORE_CODECS), RGB.
+FRAME_META = pa.schema(
+    [
+        ("frame_id", pa.string()),  # f"{source}_{camera}_{frame_number:06d}", unique in a store
+        ("source", pa.string()),  # log / video / folder name (file stem), unique per extraction
+        ("source_path", pa.string()),  # the path as given to extract
+        ("source_format", pa.string()),  # reader name: bhuman, mcap, video, images, ...
+        ("camera", pa.string()),  # upper / lower, or the stream name of non-NAO sources
+        ("timestamp_ns", pa.int64()),  # capture time (B-Human: ms since framework start x 1e6)
+        ("frame_number", pa.int64()),  # 0-based index of the image among all images of its source
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("condition", pa.string()),  # deployment condition where known (nullable)
+        ("original_name", pa.string()),  # relative file path for image-folder sources (nullable)
+        ("codec", pa.string()),
+    ]
+)
+FRAMES = FRAME_META.append(pa.field("image", pa.binary()))
+# index.parquet: the metadata of every frame plus where its pixels live.
+FRAME_INDEX = FRAME_META.append(pa.field("shard", pa.string())).append(pa.field("row", pa.int64()))
+
+# Ground truth of the simulator: one row per visible object per image.
+TRUTH = pa.schema(
+    [
+        ("frame_id", pa.string()),
+        ("source", pa.string()),
+        ("camera", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("frame_number", pa.int64()),
+        ("condition", pa.string()),
+        ("cls", pa.string()),  # ball / robot / goalpost
+        ("x1", pa.float32()),  # visible box, pixels, clipped to the image
+        ("y1", pa.float32()),
+        ("x2", pa.float32()),
+        ("y2", pa.float32()),
+        ("cx", pa.float32()),  # ball circle (unclipped), NaN for other classes
+        ("cy", pa.float32()),
+        ("r", pa.float32()),
+        ("visible_fraction", pa.float32()),
+        ("cut_by_border", pa.bool_()),
+        ("occluded", pa.bool_()),
+    ]
+)
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_name(name: str) -> str:
+    """A file-system- and annotation-tool-safe version of a source or camera name."""
+    return _UNSAFE.sub("-", name).strip("-") or "unnamed"
+
+
+def frame_id(source: str, camera: str, frame_number: int) -> str:
+    """The one definition of a frame's id; also the file stem when frames are exported."""
+    return f"{safe_name(source)}_{safe_name(camera)}_{frame_number:06d}"

@@ -1,0 +1,197 @@
+"""Stage ``simulate``: the built-in demo data, so a fresh clone runs end to end offline.
+
+:mod:`pipeline.simulate.render` draws NAO head-camera sequences of an SPL field; this module
+records them into real log files through the same writers the tests use (B-Human ``.log``
+with CMYK-packed YUYV JPEGs, MCAP with ``foxglove.CompressedImage``), one deployment
+condition per log, and writes the ground truth of every image to a table.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import schema, store
+from pipeline.logs import bhuman
+
+FORMATS = ("bhuman", "mcap")
+LOWER_DELAY_MS = 8  # the lower camera is read a few ms after the upper one
+MOTION_FRAMES_PER_CAMERA_FRAME = 3  # the Motion thread runs at ~83 Hz, cameras at 30 Hz
+
+
+def _environments() -> list[str]:
+    from pipeline.simulate.render import ENVIRONMENTS
+
+    return list(ENVIRONMENTS)
+
+
+@dataclass
+class SimulateConfig:
+    """``simulate`` section of params.yaml."""
+
+    seed: int = 2025
+    logs: int = 12
+    frames_per_log: int = 600  # time steps at 30 Hz; each gives one upper and one lower image
+    environments: list[str] = field(default_factory=_environments)
+    formats: list[str] = field(default_factory=lambda: list(FORMATS))
+    mcap_schema: str = "foxglove_compressed"
+    jpeg_quality: int = 75  # the robot's JPEGImage default
+    workers: int = 0  # logs rendered in parallel processes; 0 = one per CPU core
+
+    def validate(self) -> list[str]:
+        from pipeline.logs.mcap import SCHEMAS
+
+        problems = []
+        if self.logs < 1:
+            problems.append(f"logs: must be >= 1, got {self.logs}")
+        if self.frames_per_log < 1:
+            problems.append(f"frames_per_log: must be >= 1, got {self.frames_per_log}")
+        known = _environments()
+        bad = [e for e in self.environments if e not in known]
+        if bad or not self.environments:
+            problems.append(f"environments: must be a non-empty list of {known}, got {self.environments}")
+        bad = [f for f in self.formats if f not in FORMATS]
+        if bad or not self.formats:
+            problems.append(f"formats: must be a non-empty list of {list(FORMATS)}, got {self.formats}")
+        if self.mcap_schema not in SCHEMAS:
+            problems.append(f"mcap_schema: must be one of {list(SCHEMAS)}, got {self.mcap_schema!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            problems.append(f"jpeg_quality: must be in 1..100, got {self.jpeg_quality}")
+        if self.workers < 0:
+            problems.append(f"workers: must be >= 0, got {self.workers}")
+        return problems
+
+
+@dataclass
+class LogPlan:
+    """One log to render: its file name, condition, format and seed."""
+
+    index: int
+    name: str
+    environment: str
+    format: str
+    seed: int
+
+
+def plan_logs(config: SimulateConfig) -> list[LogPlan]:
+    """Log i gets environment i mod E and format (i div E) mod F, so every condition is
+    recorded in every format and no format is confounded with a condition."""
+    plans = []
+    n_env = len(config.environments)
+    for i in range(config.logs):
+        env = config.environments[i % n_env]
+        fmt = config.formats[(i // n_env) % len(config.formats)]
+        seed = int(np.random.SeedSequence([config.seed, i]).generate_state(1)[0])
+        plans.append(LogPlan(i, f"sim{i:02d}_{env}", env, fmt, seed))
+    return plans
+
+
+@dataclass
+class SimulateResult:
+    logs: list[Path]
+    images: int
+    truth_rows: int
+    seconds: float
+
+    def summary(self) -> str:
+        size = sum(p.stat().st_size for p in self.logs) / 1e6
+        return (f"simulate: {len(self.logs)} logs ({size:.0f} MB), {self.images} images, "
+                f"{self.truth_rows} ground-truth objects in {self.seconds:.1f} s")
+
+
+def simulate(out_dir: Path, truth_path: Path, config: SimulateConfig, progress: bool = True) -> SimulateResult:
+    """Render every planned log into ``out_dir`` and the ground truth into ``truth_path``.
+
+    Both outputs are replaced atomically; logs are rendered in parallel processes and the
+    result does not depend on how many (each log has its own seed).
+    """
+    start = time.perf_counter()
+    plans = plan_logs(config)
+    workers = min(config.workers or os.cpu_count() or 1, len(plans))
+    rows: list[dict] = []
+    paths = []
+    with store.atomic_dir(out_dir) as tmp:
+        jobs = [(p, tmp, config) for p in plans]
+        if workers == 1:
+            results = map(_record_log, jobs)
+        else:
+            pool = ProcessPoolExecutor(workers)
+            results = pool.map(_record_log, jobs)
+        try:
+            for plan, log_rows in tqdm(zip(plans, results), total=len(plans), desc="simulate", unit="log",
+                                       disable=None if progress else True):
+                rows.extend(log_rows)
+                paths.append(out_dir / _file_name(plan))
+        finally:
+            if workers != 1:
+                pool.shutdown(cancel_futures=True)
+    store.write_table(truth_path, rows, schema.TRUTH)
+    images = 2 * config.frames_per_log * len(plans)
+    return SimulateResult(paths, images, len(rows), time.perf_counter() - start)
+
+
+def _file_name(plan: LogPlan) -> str:
+    return plan.name + (".log" if plan.format == "bhuman" else ".mcap")
+
+
+def _record_log(job: tuple[LogPlan, Path, SimulateConfig]) -> list[dict]:
+    """Render one log and write it; returns its ground-truth rows."""
+    from pipeline.simulate.render import simulate_sequence
+
+    plan, out_dir, config = job
+    rows: list[dict] = []
+    path = out_dir / _file_name(plan)
+
+    def images():
+        """(camera, timestamp_ms, rgb) in recording order; collects the truth as it goes."""
+        for upper, lower in simulate_sequence(plan.seed, plan.environment, config.frames_per_log):
+            lower_ms = upper.timestamp_ms + LOWER_DELAY_MS
+            for number, frame, stamp in ((2 * upper.index, upper, upper.timestamp_ms), (2 * upper.index + 1, lower, lower_ms)):
+                rows.extend(_truth_rows(plan, frame, number, stamp))
+                yield frame.camera, stamp, frame.rgb
+
+    if plan.format == "bhuman":
+        settings = bhuman.Settings(head_name=f"Nao{plan.index:02d}", body_name=f"Nao{plan.index:02d}",
+                                   player_number=plan.index % 5 + 1, scenario=plan.environment)
+        bhuman.write_log(path, _bhuman_frames(images(), config.jpeg_quality), settings=settings)
+    else:
+        from pipeline.logs.mcap import McapImage, write_mcap
+
+        write_mcap(path, (McapImage(camera=c, timestamp_ns=ms * 1_000_000, rgb=rgb, format="jpeg", quality=config.jpeg_quality)
+                          for c, ms, rgb in images()),
+                   schema=config.mcap_schema, metadata={"condition": plan.environment, "robot": f"Nao{plan.index:02d}"})
+    return rows
+
+
+def _bhuman_frames(images, quality: int):
+    """Thread frames as a robot logs them: camera frames interleaved with Motion frames."""
+    motion_payload = bytes(96)  # stands in for JointSensorData; readers must skip it
+    for camera, stamp, rgb in images:
+        h, w = rgb.shape[:2]
+        yield bhuman.ThreadFrame("Upper" if camera == "upper" else "Lower", [
+            ("idCameraInfo", bhuman.camera_info_payload(camera, w, h)),
+            ("idJPEGImage", bhuman.jpeg_image_payload(rgb, stamp, quality)),
+        ])
+        for _ in range(MOTION_FRAMES_PER_CAMERA_FRAME // 2 + (camera == "upper")):
+            yield bhuman.ThreadFrame("Motion", [("idJointSensorData", motion_payload)])
+
+
+def _truth_rows(plan: LogPlan, frame, number: int, stamp_ms: int) -> list[dict]:
+    nan = float("nan")
+    return [
+        {
+            "frame_id": schema.frame_id(plan.name, frame.camera, number), "source": plan.name,
+            "camera": frame.camera, "timestamp_ns": stamp_ms * 1_000_000, "frame_number": number,
+            "condition": plan.environment, "cls": o.cls, "x1": o.x1, "y1": o.y1, "x2": o.x2, "y2": o.y2,
+            "cx": o.cx if o.cls == "ball" else nan, "cy": o.cy if o.cls == "ball" else nan,
+            "r": o.r if o.cls == "ball" else nan, "visible_fraction": o.visible_fraction,
+            "cut_by_border": o.cut_by_border, "occluded": o.occluded,
+        }
+        for o in frame.objects
+    ]
