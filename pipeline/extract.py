@@ -146,10 +146,13 @@ def discover(inputs: list[Path]) -> list[Source]:
         if found:
             sources.extend(found)
             continue
-        try:
-            sources.append(Source(path, logs.detect(path), path.name))
+        try:  # no logs inside: an image folder, or nothing usable
+            reader = logs.detect(path)
+            _, images = reader.open(path, ReadReport())
+            getattr(images, "close", lambda: None)()
         except InputError as exc:
             raise InputError(path, f"no logs, videos or images found ({exc.problem})") from None
+        sources.append(Source(path, reader, path.name))
     seen: dict[str, Path] = {}
     for s in sources:
         key = schema.safe_name(s.name)

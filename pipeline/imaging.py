@@ -141,7 +141,10 @@ def decode_raw(data: bytes, encoding: str, width: int, height: int, step: int = 
 
 def decode_compressed(data: bytes) -> np.ndarray:
     """JPEG / PNG / WebP bytes -> RGB (OpenCV, EXIF orientation applied as annotation tools do)."""
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    except cv2.error as exc:
+        raise FrameError(f"cannot decode compressed image ({len(data)} bytes): {exc}") from exc
     if arr is None:
         raise FrameError(f"cannot decode compressed image ({len(data)} bytes)")
     return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)

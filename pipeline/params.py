@@ -62,15 +62,19 @@ def build(cls, values: dict, section: str):
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
     problems = [f"{section}.{k}: unknown setting (known: {', '.join(sorted(fields))})" for k in values if k not in fields]
+    typed = {}
     for name in fields & values.keys():
-        if not _check(values[name], hints[name]):
+        if _check(values[name], hints[name]):
+            typed[name] = values[name]
+        else:
             problems.append(f"{section}.{name}: expected {_describe(hints[name])}, got {values[name]!r}")
-    if not problems:
-        obj = cls(**{k: v for k, v in values.items() if k in fields})
-        problems = [f"{section}.{p}" for p in getattr(obj, "validate", lambda: [])()]
-        if not problems:
-            return obj
-    raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+    # Range checks on the well-typed values (the others fall back to defaults here), so one
+    # message lists every problem.
+    obj = cls(**typed)
+    problems += [f"{section}.{p}" for p in getattr(obj, "validate", lambda: [])()]
+    if problems:
+        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+    return obj
 
 
 def _describe(hint) -> str:

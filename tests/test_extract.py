@@ -85,7 +85,8 @@ def test_lower_images_before_the_first_upper_are_kept(tmp_path):
     write_camera_log(log, 5, lower_first=True)
     extract([log], tmp_path / "frames", ExtractConfig(every_nth=2), progress=False)
     idx = FramesStore(tmp_path / "frames").index
-    assert list(zip(idx["camera"], idx["frame_number"])) == [("lower", 0), ("upper", 3), ("lower", 4), ("upper", 7), ("lower", 8)]
+    # images: lower 0, upper 1 | upper 2, lower 3 | upper 4, lower 5 | upper 6, lower 7 | upper 8, lower 9
+    assert list(zip(idx["camera"], idx["frame_number"])) == [("lower", 0), ("upper", 2), ("lower", 3), ("upper", 6), ("lower", 7)]
 
 
 def test_store_schema_index_and_sharding(tmp_path):

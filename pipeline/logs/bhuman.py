@@ -35,6 +35,7 @@ UNKNOWN_SIZE = 0xFFFFFFFF
 _COUNT_MASK = 0x0FFFFFFF
 _LEGACY_HEIGHT_BIT = 0x80000000
 DEFAULT_SETTING = "Default"
+_RELEASE_BYTES = 64 << 20  # drop walked pages of the mapping every 64 MB
 
 # The message ids the reader needs, by name; all others are skipped. Ids are per file.
 FRAME_BEGIN, FRAME_FINISHED = "idFrameBegin", "idFrameFinished"
@@ -217,7 +218,7 @@ class BHumanReader:
                     if end < len(mm) and mm[end] != TAG_INDICES:
                         report.problems.append(f"unexpected chunk tag {mm[end]} after the queue at byte {end}")
             state = _QueueState(path, ids, report)
-            yield from state.messages(mm, c.pos, end, base=0)
+            yield from state.messages(mm, c.pos, end)
             state.finish()
         else:
             state = _QueueState(path, ids, report)
@@ -238,7 +239,7 @@ class BHumanReader:
                     report.problems.append(f"compressed block at byte {pos} does not inflate ({exc}); rest of log skipped")
                     break
                 # Each block is an 8-byte queue header followed by messages.
-                yield from state.messages(block, 8, len(block), base=None, block_at=pos)
+                yield from state.messages(block, 8, len(block), block_at=pos)
                 pos += 4 + n
             state.finish()
 
@@ -252,21 +253,29 @@ class _QueueState:
         self.frame: _Frame | None = None
         self.frame_at = 0
 
-    def messages(self, buf, pos: int, end: int, base: int | None, block_at: int = 0) -> Iterator[LogImage]:
-        """``base`` None: ``buf`` is an inflated block (offsets refer to the block's file offset)."""
+    def messages(self, buf, pos: int, end: int, block_at: int | None = None) -> Iterator[LogImage]:
+        """Messages in ``buf[pos:end]``. ``buf`` is the memory-mapped file (offsets are file
+        offsets) or, with ``block_at``, an inflated snappy block found at that file offset."""
         names = self.names
+        released = pos & ~(mmap.PAGESIZE - 1)
         while pos < end:
+            where = pos if block_at is None else block_at
             if pos + 4 > end:
-                self._cut(pos if base is not None else block_at, end - pos)
+                self._cut(where, end - pos)
                 return
             header = struct.unpack_from("<I", buf, pos)[0]
             msg_id, size = header & 0xFF, header >> 8
             start = pos + 4
             if start + size > end:
-                self._cut(pos if base is not None else block_at, end - pos)
+                self._cut(where, end - pos)
                 return
+            if block_at is None and pos - released >= _RELEASE_BYTES:
+                # Pages already walked are dropped from this process (re-read from the file if
+                # ever touched again), so memory stays flat however long the log is.
+                upto = pos & ~(mmap.PAGESIZE - 1)
+                buf.madvise(mmap.MADV_DONTNEED, released, upto - released)
+                released = upto
             name = names.get(msg_id)
-            where = pos if base is not None else block_at
             if name in (FRAME_BEGIN, PROCESS_BEGIN):
                 if self.frame is not None:
                     self.report.problems.append(f"frame of thread {self.frame.thread} at byte {self.frame_at} never finished")
@@ -283,7 +292,7 @@ class _QueueState:
                 if size >= 1 and buf[start] < len(CAMERAS):
                     self.frame.camera = CAMERAS[buf[start]]
             elif name in (JPEG_IMAGE, CAMERA_IMAGE):
-                image = self._image(buf, start, size, name, where, base is None)
+                image = self._image(buf, start, size, name, where)
                 if image is not None:
                     self.frame.images.append(image)
             pos = start + size
@@ -311,7 +320,7 @@ class _QueueState:
         except _Truncated:
             return "?"
 
-    def _image(self, buf, start: int, size: int, name: str, where: int, inflated: bool) -> LogImage | None:
+    def _image(self, buf, start: int, size: int, name: str, where: int) -> LogImage | None:
         """An image message -> LogImage, or None (counted) when its size fields are impossible."""
         if name == JPEG_IMAGE:
             if size < 16:

@@ -246,9 +246,10 @@ def test_yuv_conversion_is_full_range_like_bhuman():
     yuyv = np.array([[[16, 128, 235, 128], [0, 0, 255, 255]]], np.uint8)
     rgb = imaging.yuyv_to_rgb(yuyv)
     assert rgb[0, 0].tolist() == [16, 16, 16] and rgb[0, 1].tolist() == [235, 235, 235]
-    # Y=0, U=V=0: R = 0 + 1.402*(-128) < 0 -> 0; G = 0 + 0.344*128 + 0.714*128 = 135.4 -> 135.
-    assert rgb[0, 2].tolist() == [0, 135, 0]
-    assert rgb[0, 3].tolist() == [255, 255, 255]
+    # U=0, V=255 (U'=-128, V'=127), fixed point: R = Y + (91881*127 >> 16) = Y + 178,
+    # G = Y - ((22544*-128 + 46792*127) >> 16) = Y - 46, B = Y + (116129*-128 >> 16) = Y - 227.
+    assert rgb[0, 2].tolist() == [178, 0, 0]
+    assert rgb[0, 3].tolist() == [255, 209, 28]
     # Against the float formula on random data: never more than one level off (fixed point floors).
     rng = np.random.default_rng(0)
     q = rng.integers(0, 256, (7, 9, 4), dtype=np.uint8)

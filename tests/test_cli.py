@@ -1,0 +1,59 @@
+"""The command line: --help everywhere, clear errors and exit codes, no traceback for user errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.cli import build_parser, main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def commands() -> list[str]:
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sorted(sub.choices)
+
+
+def test_every_command_has_help():
+    assert {"simulate", "extract"} <= set(commands())
+    for command in commands():
+        done = subprocess.run([sys.executable, "-m", "pipeline", command, "--help"], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert "usage: python -m pipeline" in done.stdout and "--out" in done.stdout
+
+
+def test_console_script_is_declared():
+    assert 'ssl-ball = "pipeline.cli:main"' in (ROOT / "pyproject.toml").read_text()
+
+
+def test_bad_input_exits_non_zero_with_the_file_named(tmp_path, capsys):
+    bad = tmp_path / "broken.log"
+    bad.write_bytes(b"\x09not a log at all")
+    params = tmp_path / "params.yaml"
+    params.write_text("extract:\n  every_nth: 20\n")
+    code = main(["--params", str(params), "--quiet", "extract", "--input", str(bad), "--out", str(tmp_path / "f")])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert f"error: {bad}: unknown log format" in err and "Traceback" not in err
+    assert not (tmp_path / "f").exists()
+
+
+def test_invalid_params_are_listed_together(tmp_path, capsys):
+    params = tmp_path / "params.yaml"
+    params.write_text("extract:\n  every_nth: -1\n  codec: gif\n")
+    code = main(["--params", str(params), "extract", "--input", str(tmp_path), "--out", str(tmp_path / "f")])
+    err = capsys.readouterr().err
+    assert code == 1 and "extract.every_nth" in err and "extract.codec" in err
+
+
+@pytest.mark.parametrize("text,message", [("extract: [1, 2]\n", "must be a mapping"), ("a: b: c\n", "not valid YAML")])
+def test_malformed_params_file(tmp_path, capsys, text, message):
+    params = tmp_path / "params.yaml"
+    params.write_text(text)
+    assert main(["--params", str(params), "extract", "--out", str(tmp_path / "f")]) == 1
+    assert message in capsys.readouterr().err
