@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.store import FramesStore
+from pipeline import schema
+from pipeline.store import FramesStore, read_table
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -51,8 +52,12 @@ def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(pro
     assert len(store) == 16
     assert set(store.index["source_format"]) == {"bhuman", "mcap"}
     assert set(store.index["condition"]) == {"indoor", "outdoor_sun"}
-    truth = project / "data" / "sim" / "truth.parquet"
-    assert truth.is_file()
+    # Ground truth and frames share frame ids: same camera and timestamp for every kept frame.
+    truth = read_table(project / "data" / "sim" / "truth.parquet", schema.TRUTH)
+    joined = store.index.merge(truth, on="frame_id", suffixes=("", "_truth"))
+    assert joined["frame_id"].nunique() >= len(store) // 2  # most frames show some object
+    assert (joined["camera"] == joined["camera_truth"]).all()
+    assert (joined["timestamp_ns"] == joined["timestamp_ns_truth"]).all()
     lock = (project / "dvc.lock").read_text()
     again = run(["dvc", "repro", "extract"], project)
     assert "Running stage" not in again

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -231,3 +233,29 @@ def test_index_dtypes_match_the_schema(tmp_path):
     extract([log], tmp_path / "frames", ExtractConfig(every_nth=1), progress=False)
     idx = pd.read_parquet(tmp_path / "frames" / "index.parquet")
     assert idx["timestamp_ns"].dtype == np.int64 and idx["width"].dtype == np.int32
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+needs_shared = pytest.mark.skipif(not (SHARED / "data").is_dir(), reason="../shared/data (real fixture files) is not here")
+
+
+@needs_shared
+def test_real_mcap_files_fail_extraction_with_the_file_named(tmp_path):
+    files = sorted((SHARED / "data" / "formats" / "mcap").rglob("*.mcap"))
+    assert len(files) >= 14
+    for f in files:
+        with pytest.raises(InputError, match=re.escape(str(f)) + ": (no image channel|.*no channels|corrupt MCAP)"):
+            extract([f], tmp_path / "frames", ExtractConfig(), progress=False)
+        assert not (tmp_path / "frames").exists()
+
+
+@needs_shared
+def test_real_nao_frames_from_an_image_folder(tmp_path):
+    folder = SHARED / "data" / "spl-roboeireann"
+    result = extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
+    store = FramesStore(tmp_path / "frames")
+    assert result.frames == len(store) == 291
+    assert set(zip(store.index["width"], store.index["height"])) == {(640, 480)}
+    meta, rgb = next(store.frames())
+    original = imaging.decode_compressed((folder / meta["original_name"]).read_bytes())
+    np.testing.assert_array_equal(rgb, original)  # the store is lossless
