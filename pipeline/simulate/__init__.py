@@ -142,8 +142,11 @@ def _file_name(plan: LogPlan) -> str:
 
 def _record_log(job: tuple[LogPlan, Path, SimulateConfig]) -> list[dict]:
     """Render one log and write it; returns its ground-truth rows."""
+    import cv2
+
     from pipeline.simulate.render import simulate_sequence
 
+    cv2.setNumThreads(1)  # one log per process already uses every core
     plan, out_dir, config = job
     rows: list[dict] = []
     path = out_dir / _file_name(plan)
