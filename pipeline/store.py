@@ -28,6 +28,18 @@ INDEX_FILE = "index.parquet"
 ROW_GROUP_ROWS = 32  # small row groups: reading one frame reads little more than that frame
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _publishable(path: Path) -> None:
+    """mkstemp/mkdtemp create private (0600/0700) entries; give outputs the usual umask modes."""
+    mode = 0o777 if path.is_dir() else 0o666
+    os.chmod(path, mode & ~_umask())
+
+
 @contextlib.contextmanager
 def atomic_dir(out: str | Path) -> Iterator[Path]:
     """Yield a fresh temporary directory beside ``out``; on success it replaces ``out``.
@@ -46,6 +58,7 @@ def atomic_dir(out: str | Path) -> Iterator[Path]:
     if out.exists() or out.is_symlink():
         old = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, old)
+    _publishable(tmp)
     os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
@@ -60,6 +73,7 @@ def atomic_file(out: str | Path, mode: str = "wb") -> Iterator:
     try:
         with os.fdopen(fd, mode) as f:
             yield f
+        _publishable(Path(tmp))
         os.replace(tmp, out)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -16,7 +16,6 @@ from __future__ import annotations
 import mmap
 import os
 import struct
-import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 from pipeline import imaging
 from pipeline.errors import InputError
 from pipeline.logs.base import LogImage, ReadReport, SourceInfo
+from pipeline.store import atomic_file
 
 TAG_QUEUE, TAG_COMPRESSED_QUEUE, TAG_MESSAGE_IDS, TAG_TYPE_INFO, TAG_SETTINGS, TAG_INDICES = 0, 1, 2, 3, 4, 5
 SETTINGS_VERSION = 1
@@ -443,25 +443,17 @@ def write_log(
         "idProcessFinished", "idGameControllerData",
     ]
     ids = {n: i for i, n in enumerate(names)}
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as out:
-            if settings is not None:
-                s = settings
-                out.write(bytes([TAG_SETTINGS]) + struct.pack("<I", SETTINGS_VERSION) + _string(s.head_name)
-                          + _string(s.body_name) + struct.pack("<i", s.player_number) + _string(s.location) + _string(s.scenario))
-            out.write(bytes([TAG_MESSAGE_IDS, len(names)]) + b"".join(map(_string, names)))
-            out.write(bytes([TAG_TYPE_INFO]) + _type_info())
-            if queue == "snappy":
-                _write_snappy_queue(out, frames, ids, frames_per_block)
-            else:
-                _write_plain_queue(out, frames, ids, sized=queue == "simrobot")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path) as out:
+        if settings is not None:
+            s = settings
+            out.write(bytes([TAG_SETTINGS]) + struct.pack("<I", SETTINGS_VERSION) + _string(s.head_name)
+                      + _string(s.body_name) + struct.pack("<i", s.player_number) + _string(s.location) + _string(s.scenario))
+        out.write(bytes([TAG_MESSAGE_IDS, len(names)]) + b"".join(map(_string, names)))
+        out.write(bytes([TAG_TYPE_INFO]) + _type_info())
+        if queue == "snappy":
+            _write_snappy_queue(out, frames, ids, frames_per_block)
+        else:
+            _write_plain_queue(out, frames, ids, sized=queue == "simrobot")
 
 
 def _frame_bytes(frame: ThreadFrame, ids: dict[str, int]) -> bytes:

@@ -19,7 +19,6 @@ import json
 import os
 import re
 import struct
-import uuid
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from pipeline import imaging
 from pipeline.errors import InputError
 from pipeline.logs.base import LogImage, ReadReport, SourceInfo
+from pipeline.store import atomic_file
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
@@ -791,23 +791,16 @@ def write_mcap(
     if compression not in _COMPRESSIONS:
         raise ValueError(f"unknown chunk compression {compression!r} (known: {', '.join(_COMPRESSIONS)})")
     compressed = schema.endswith("compressed")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            sink = _SINKS[encoding](f, schema, _COMPRESSIONS[compression], chunk_size)
-            if metadata:
-                sink.add_metadata("recording", dict(metadata))
-            sequences: Counter[str] = Counter()
-            for image in images:
-                topic = image.topic or f"/camera/{image.camera}/image" + ("/compressed" if compressed else "")
-                log_time = image.timestamp_ns if image.log_time_ns is None else image.log_time_ns
-                frame_id = image.frame_id if image.frame_id is not None else f"{image.camera}_camera"
-                payload = _payload(image, compressed)
-                sink.write(topic, frame_id, image.timestamp_ns, log_time, sequences[topic], payload)
-                sequences[topic] += 1
-            sink.finish()
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as f:
+        sink = _SINKS[encoding](f, schema, _COMPRESSIONS[compression], chunk_size)
+        if metadata:
+            sink.add_metadata("recording", dict(metadata))
+        sequences: Counter[str] = Counter()
+        for image in images:
+            topic = image.topic or f"/camera/{image.camera}/image" + ("/compressed" if compressed else "")
+            log_time = image.timestamp_ns if image.log_time_ns is None else image.log_time_ns
+            frame_id = image.frame_id if image.frame_id is not None else f"{image.camera}_camera"
+            payload = _payload(image, compressed)
+            sink.write(topic, frame_id, image.timestamp_ns, log_time, sequences[topic], payload)
+            sequences[topic] += 1
+        sink.finish()
