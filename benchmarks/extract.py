@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import struct
 import subprocess
@@ -118,13 +119,18 @@ def time_kept_work(kept, codec: str = "png", level: int = 1) -> tuple[float, int
     return time.perf_counter() - start, size
 
 
+# Peak RSS of the child itself. (getrusage's ru_maxrss survives fork + exec on Linux and would
+# report this benchmark's own memory; VmHWM belongs to the new address space.)
+PEAK_RSS_MB = "int(next(l for l in open('/proc/self/status') if l.startswith('VmHWM')).split()[1]) / 1024"
+
+
 def run_extract(log: Path, out: Path) -> tuple[float, int, dict]:
     """``extract`` in a fresh process: wall time and that process's peak RSS (MB)."""
     code = (
-        "import resource, sys, json; from pathlib import Path;"
+        "import json; from pathlib import Path;"
         "from pipeline.extract import extract, ExtractConfig;"
         f"r = extract([Path({str(log)!r})], Path({str(out)!r}), ExtractConfig(every_nth={EVERY_NTH}), progress=False);"
-        "print(json.dumps({'frames': r.frames, 'rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))"
+        f"print(json.dumps({{'frames': r.frames, 'rss_mb': {PEAK_RSS_MB}}}))"
     )
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
@@ -133,27 +139,34 @@ def run_extract(log: Path, out: Path) -> tuple[float, int, dict]:
     return elapsed, info["rss_mb"], info
 
 
-def interpreter_startup() -> float:
+def interpreter_startup() -> tuple[float, float]:
+    """Seconds and peak RSS (MB) of a process that only imports the extract stage."""
+    code = f"import pipeline.extract; print({PEAK_RSS_MB})"
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import pipeline.extract"], cwd=ROOT, check=True)
-    return time.perf_counter() - start
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True)
+    return time.perf_counter() - start, float(done.stdout.strip())
 
 
 def bench_log(kind: str, path: Path, kept, work: Path) -> dict:
     size = path.stat().st_size
     read_s = time_read(path)
     kept_s, _ = time_kept_work(kept)
-    startup = interpreter_startup()
+    startup, import_rss = interpreter_startup()
     total_s, rss, info = run_extract(path, work / f"frames-{kind}")
     extract_s = total_s - startup  # imports are not per-log work
     assert info["frames"] == len(kept), (info, len(kept))
     ratio = extract_s / (read_s + kept_s)
+    cores = os.cpu_count() or 1
+    # The same work spread perfectly over every core: what extract's thread pool could reach.
+    ratio_cores = extract_s / (read_s + kept_s / cores)
     print(f"{kind:7s} {size / 1e9:5.2f} GB  extract {extract_s:6.1f} s  {size / 1e6 / extract_s:7.1f} MB/s  "
           f"{len(kept) / extract_s:6.1f} kept frames/s  read {read_s:5.2f} s  kept decode+encode {kept_s:6.1f} s  "
-          f"ratio {ratio:4.2f}  peak RSS {rss:5.0f} MB")
+          f"ratio {ratio:4.2f} (vs {cores} ideal cores {ratio_cores:4.2f})  "
+          f"peak RSS {rss:5.0f} MB (imports alone {import_rss:.0f} MB)", flush=True)
     shutil.rmtree(work / f"frames-{kind}", ignore_errors=True)
     return {"kind": kind, "bytes": size, "extract_s": extract_s, "read_s": read_s, "kept_s": kept_s,
-            "ratio": ratio, "rss_mb": rss, "kept": len(kept)}
+            "ratio": ratio, "ratio_all_cores": ratio_cores, "rss_mb": rss, "import_rss_mb": import_rss,
+            "kept": len(kept)}
 
 
 def codec_table(kept) -> None:
@@ -186,20 +199,14 @@ def main() -> None:
     try:
         print(f"writing logs of {args.gb} GB into {work} ...", flush=True)
         results = []
-        for fraction in (0.25, 0.5):  # memory must stay flat as the log grows
-            path = work / f"small-{fraction}.log"
-            kept = write_bhuman(path, pairs, int(target * fraction))
-            results.append(bench_log(f"bhuman", path, kept, work))
-            path.unlink()
-        path = work / "big.log"
-        kept = write_bhuman(path, pairs, target)
-        results.append(bench_log("bhuman", path, kept, work))
-        codec_table(kept)
-        path.unlink()
-        path = work / "big.mcap"
-        kept = write_mcap(path, pairs, target)
-        results.append(bench_log("mcap", path, kept, work))
-        path.unlink()
+        for kind, write in (("bhuman", write_bhuman), ("mcap", write_mcap)):
+            for fraction in (0.25, 0.5, 1.0):  # memory must stay flat as the log grows
+                path = work / f"{kind}-{fraction}.{'log' if kind == 'bhuman' else 'mcap'}"
+                kept = write(path, pairs, int(target * fraction))
+                results.append(bench_log(kind, path, kept, work))
+                if kind == "bhuman" and fraction == 1.0:
+                    codec_table(kept)
+                path.unlink()
         print("\n" + json.dumps(results, indent=1))
     finally:
         if not args.work:

@@ -115,23 +115,18 @@ def simulate(out_dir: Path, truth_path: Path, config: SimulateConfig, progress: 
     plans = plan_logs(config)
     workers = min(config.workers or os.cpu_count() or 1, len(plans))
     rows: list[dict] = []
-    paths = []
-    with store.atomic_dir(out_dir) as tmp:
-        jobs = [(p, tmp, config) for p in plans]
-        if workers == 1:
-            results = map(_record_log, jobs)
-        else:
-            pool = ProcessPoolExecutor(workers)
-            results = pool.map(_record_log, jobs)
-        try:
-            for plan, log_rows in tqdm(zip(plans, results), total=len(plans), desc="simulate", unit="log",
-                                       disable=None if progress else True):
+    pool = ProcessPoolExecutor(workers)
+    try:
+        with store.atomic_dir(out_dir) as tmp:
+            results = pool.map(_record_log, [(p, tmp, config) for p in plans])
+            for log_rows in tqdm(results, total=len(plans), desc="simulate", unit="log",
+                                 disable=None if progress else True):
                 rows.extend(log_rows)
-                paths.append(out_dir / _file_name(plan))
-        finally:
-            if workers != 1:
-                pool.shutdown(cancel_futures=True)
-    store.write_table(truth_path, rows, schema.TRUTH)
+            # Inside the block: a failure here leaves the previous logs and truth as they were.
+            store.write_table(truth_path, rows, schema.TRUTH)
+    finally:
+        pool.shutdown(cancel_futures=True)
+    paths = [out_dir / _file_name(p) for p in plans]
     images = 2 * config.frames_per_log * len(plans)
     return SimulateResult(paths, images, len(rows), time.perf_counter() - start)
 
