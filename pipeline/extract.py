@@ -9,6 +9,7 @@ release the GIL), in order, into the store's shards.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -146,13 +147,7 @@ def discover(inputs: list[Path]) -> list[Source]:
         if found:
             sources.extend(found)
             continue
-        try:  # no logs inside: an image folder, or nothing usable
-            reader = logs.detect(path)
-            _, images = reader.open(path, ReadReport())
-            getattr(images, "close", lambda: None)()
-        except InputError as exc:
-            raise InputError(path, f"no logs, videos or images found ({exc.problem})") from None
-        sources.append(Source(path, reader, path.name))
+        sources.append(Source(path, logs.detect(path), path.name))  # an image folder, checked on opening
     seen: dict[str, Path] = {}
     for s in sources:
         key = schema.safe_name(s.name)
@@ -191,7 +186,12 @@ def extract(inputs: list[Path], out: Path, config: ExtractConfig, png_dir: Path 
     start = time.perf_counter()
     sources = discover(inputs)
     for s in sources:  # fail fast: headers of every input, before writing anything
-        _, images = s.reader.open(s.path, ReadReport())
+        try:
+            _, images = s.reader.open(s.path, ReadReport())
+        except InputError as exc:
+            if s.path.is_dir():  # a folder without logs that is no image folder either
+                raise InputError(s.path, f"no logs, videos or images found ({exc.problem})") from None
+            raise
         getattr(images, "close", lambda: None)()
     workers = config.workers or os.cpu_count() or 1
     reports: list[SourceReport] = []
@@ -212,16 +212,8 @@ def _size(path: Path) -> int:
     return path.stat().st_size if path.is_file() else sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-class _NoDir:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
-
-
 def _optional_dir(path: Path | None):
-    return store.atomic_dir(path) if path is not None else _NoDir()
+    return store.atomic_dir(path) if path is not None else contextlib.nullcontext()
 
 
 def _extract_source(s: Source, writer: store.FramesWriter, pool: ThreadPoolExecutor, workers: int,
