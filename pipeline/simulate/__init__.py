@@ -8,6 +8,7 @@ condition per log, and writes the ground truth of every image to a table.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -115,7 +116,9 @@ def simulate(out_dir: Path, truth_path: Path, config: SimulateConfig, progress: 
     plans = plan_logs(config)
     workers = min(config.workers or os.cpu_count() or 1, len(plans))
     rows: list[dict] = []
-    pool = ProcessPoolExecutor(workers)
+    # spawn, not fork: forking a process that already runs threads (OpenCV's, a thread pool of
+    # an earlier stage in the same process) can deadlock the child.
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     try:
         with store.atomic_dir(out_dir) as tmp:
             results = pool.map(_record_log, [(p, tmp, config) for p in plans])
