@@ -139,7 +139,9 @@ def discover(inputs: list[Path]) -> list[Source]:
             sources.append(Source(path, logs.detect(path), path.stem))
             continue
         found = []
-        for f in sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith(".")):
+        # Hidden entries (.git, .dvc/cache, editor files) are never sources.
+        visible = (p for p in path.rglob("*") if not any(part.startswith(".") for part in p.relative_to(path).parts))
+        for f in sorted(p for p in visible if p.is_file()):
             try:
                 found.append(Source(f, logs.detect(f), f.stem))
             except InputError:

@@ -192,6 +192,8 @@ def test_folder_of_logs_skips_sidecar_files(tmp_path):
     folder.mkdir()
     write_camera_log(folder / "one.log", 2)
     (folder / "notes.txt").write_text("not a log")
+    (folder / ".dvc" / "cache").mkdir(parents=True)  # a cached copy of a log is no second source
+    _copy(folder / "one.log", folder / ".dvc" / "cache" / "3f2a.log")
     result = extract([folder], tmp_path / "frames", ExtractConfig(every_nth=1), progress=False)
     assert [r.source for r in result.reports] == ["one"]
 
