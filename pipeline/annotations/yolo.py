@@ -1,0 +1,91 @@
+"""YOLO txt labels (Ultralytics, Roboflow, darknet exports): ``cls cx cy w h [conf]`` per line,
+normalised to the image size, or ``cls x1 y1 x2 y2 x3 y3 ...`` polygons (segmentation exports),
+whose bounding box is taken. Class names come from ``data.yaml`` / ``*.yaml`` (``names`` as a
+list or a dict) or ``classes.txt`` when the folder has one, else from the caller."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from pipeline.annotations.base import Box, ImageAnnotations
+from pipeline.errors import InputError
+
+
+def class_names(folder: Path) -> dict[int, str] | None:
+    """``names`` of a dataset YAML (data.yaml first) or the lines of classes.txt, if any."""
+    candidates = sorted(folder.glob("*.yaml"), key=lambda p: (p.name != "data.yaml", p.name))
+    for path in candidates:
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(path, f"not valid YAML ({exc})") from None
+        names = data.get("names") if isinstance(data, dict) else None
+        if isinstance(names, list):
+            return {i: str(n) for i, n in enumerate(names)}
+        if isinstance(names, dict):
+            try:
+                return {int(k): str(v) for k, v in names.items()}
+            except ValueError:
+                raise InputError(path, f"names keys must be class ids, got {list(names)[:5]}") from None
+    classes = folder / "classes.txt"
+    if classes.is_file():
+        return {i: line.strip() for i, line in enumerate(classes.read_text().splitlines()) if line.strip()}
+    return None
+
+
+def read_label_file(path: Path, names: dict[int, str]) -> list[Box]:
+    """One YOLO txt file -> normalised boxes; a clear error naming the file and line."""
+    boxes = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        where = f"line {number}"
+        try:
+            cls = int(parts[0])
+            values = [float(v) for v in parts[1:]]
+        except ValueError:
+            raise InputError(path, f"{where}: expected 'class cx cy w h', got {line.strip()!r}") from None
+        if cls not in names:
+            raise InputError(path, f"{where}: class id {cls} has no name (known: {sorted(names)})")
+        score = None
+        if len(values) in (4, 5):
+            cx, cy, w, h = values[:4]
+            score = values[4] if len(values) == 5 else None
+            x1, y1, x2, y2 = cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
+        elif len(values) >= 6 and len(values) % 2 == 0:
+            xs, ys = values[0::2], values[1::2]
+            x1, y1, x2, y2 = min(xs), min(ys), max(xs), max(ys)
+        else:
+            raise InputError(path, f"{where}: {len(values)} numbers after the class id; expected 4 (box), "
+                                   "5 (box + confidence) or an even number >= 6 (polygon)")
+        if not (x2 > x1 and y2 > y1):
+            raise InputError(path, f"{where}: box has non-positive size")
+        if min(x1, y1) < -0.01 or max(x2, y2) > 1.01:
+            raise InputError(path, f"{where}: coordinates must be normalised to 0..1, got {values[:4]}")
+        boxes.append(Box(names[cls], x1, y1, x2, y2, score))
+    return boxes
+
+
+def read_folder(folder: Path, names: dict[int, str] | None = None) -> list[ImageAnnotations]:
+    """Every ``*.txt`` label file below ``folder`` (classes.txt and README-like files aside).
+
+    ``names``: class id -> name for exports that carry no names file (the folder's own names
+    file wins when present)."""
+    folder = Path(folder)
+    # Dataset YAMLs sit at the dataset root: test/labels/ -> ../../data.yaml (Roboflow, Ultralytics).
+    found = next((n for d in [folder, *list(folder.resolve().parents)[:3]] if (n := class_names(d))), None) or names
+    if found is None:
+        raise InputError(folder, "YOLO labels without class names: add data.yaml or classes.txt, "
+                                 "or give the class names in params")
+    out = []
+    for path in sorted(folder.rglob("*.txt")):
+        if path.name == "classes.txt" or path.name.lower().startswith("readme"):
+            continue
+        rel = path.relative_to(folder).as_posix()
+        out.append(ImageAnnotations(name=rel, boxes=read_label_file(path, found), normalized=True))
+    if not out:
+        raise InputError(folder, "no YOLO .txt label files found")
+    return out
