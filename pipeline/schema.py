@@ -55,6 +55,26 @@ TRUTH = pa.schema(
     ]
 )
 
+# Labels (pseudo from a labeller, or refined by people): one row per box. The same table feeds
+# the patches stage whatever produced it.
+LABELS = pa.schema(
+    [
+        ("frame_id", pa.string()),
+        ("cls", pa.string()),  # ball / robot
+        ("x1", pa.float32()),  # box, pixels, x2/y2 exclusive
+        ("y1", pa.float32()),
+        ("x2", pa.float32()),
+        ("y2", pa.float32()),
+        ("cx", pa.float32()),  # ball circle, pixels (NaN for other classes)
+        ("cy", pa.float32()),
+        ("r", pa.float32()),
+        ("score", pa.float32()),  # 0..1; 1 for labels people made
+        ("backend", pa.string()),  # classical / yolo_world / labels / a tool name
+        ("backend_version", pa.string()),  # algorithm version or weights / file hash
+        ("origin", pa.string()),  # pseudo / refined
+    ]
+)
+
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
