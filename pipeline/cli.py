@@ -33,6 +33,15 @@ def _extract(args: argparse.Namespace) -> None:
     print(result.summary())
 
 
+def _prelabel(args: argparse.Namespace) -> None:
+    from pipeline.prelabel import PrelabelConfig, prelabel
+
+    config = stage_config(PrelabelConfig, args.params, "prelabel", {"backend": args.backend})
+    result = prelabel(Path(args.frames), Path(args.out), config, Path(args.truth) if args.truth else None,
+                      progress=not args.quiet)
+    print(result.summary())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -60,6 +69,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--codec", help="override extract.codec (png, webp, zstd)")
     p.add_argument("--workers", type=int, help="override extract.workers (0 = all cores)")
     p.set_defaults(run=_extract)
+
+    p = sub.add_parser("prelabel", help="pseudo-label every frame (classical, or existing YOLO/COCO detections)",
+                       description="Run a labeller backend over the frames store and write one row per box "
+                                   "(ball, robot) to a Parquet table; with --truth, print ball precision/recall.")
+    p.add_argument("--frames", required=True, help="frames store folder")
+    p.add_argument("--out", required=True, help="labels Parquet file (replaced atomically)")
+    p.add_argument("--backend", help="override prelabel.backend")
+    p.add_argument("--truth", help="ground-truth table (the simulator's) to measure pseudo-label quality")
+    p.set_defaults(run=_prelabel)
     return parser
 
 

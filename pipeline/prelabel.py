@@ -1,0 +1,152 @@
+"""Stage ``prelabel``: pseudo-labels for every frame from a labeller backend.
+
+The paper pre-labels with YOLO-World; the ``classical`` backend needs no weights so the demo
+runs anywhere, and ``labels`` reads detections a team already has. Whatever the backend, the
+output is one ``schema.LABELS`` table and, where the simulator's truth exists, the ball
+precision and recall of those pseudo-labels, so users see how noisy they are.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pipeline import metrics, schema, store
+from pipeline.errors import InputError
+from pipeline.labelers.base import CLASSES, Detection, Labeller
+
+BACKENDS = ("classical", "labels")
+
+
+@dataclass
+class PrelabelConfig:
+    """``prelabel`` section of params.yaml."""
+
+    backend: str = "classical"
+    score_threshold: float = 0.3
+    nms_iou: float = 0.5
+    batch_size: int = 16
+    labels_path: str = ""  # backend "labels": a folder of YOLO txt files or a COCO JSON file
+    yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
+
+    def validate(self) -> list[str]:
+        problems = []
+        if self.backend not in BACKENDS:
+            problems.append(f"backend: must be one of {list(BACKENDS)}, got {self.backend!r}")
+        if not 0 <= self.score_threshold <= 1:
+            problems.append(f"score_threshold: must be in 0..1, got {self.score_threshold}")
+        if not 0 < self.nms_iou <= 1:
+            problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
+        if self.batch_size < 1:
+            problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.backend == "labels" and not self.labels_path:
+            problems.append("labels_path: backend 'labels' needs the folder or file of existing detections")
+        return problems
+
+
+def make_labeller(config: PrelabelConfig) -> Labeller:
+    if config.backend == "classical":
+        from pipeline.labelers.classical import ClassicalLabeller
+
+        return ClassicalLabeller()
+    from pipeline.labelers.from_files import FileLabeller
+
+    return FileLabeller(Path(config.labels_path), yolo_names=dict(enumerate(config.yolo_names)))
+
+
+def _rows(frame_id: str, dets: list[Detection], labeller: Labeller, config: PrelabelConfig) -> list[dict]:
+    """Threshold, per-class NMS, and the table rows of one frame."""
+    rows = []
+    for cls in CLASSES:
+        mine = [d for d in dets if d.cls == cls and d.score >= config.score_threshold]
+        if not mine:
+            continue
+        keep = metrics.nms(np.array([[d.x1, d.y1, d.x2, d.y2] for d in mine]), np.array([d.score for d in mine]),
+                           config.nms_iou)
+        for d in (mine[i] for i in keep):
+            cx, cy, r = d.circle() if cls == "ball" else (math.nan, math.nan, math.nan)
+            rows.append({"frame_id": frame_id, "cls": cls, "x1": d.x1, "y1": d.y1, "x2": d.x2, "y2": d.y2,
+                         "cx": cx, "cy": cy, "r": r, "score": d.score, "backend": labeller.name,
+                         "backend_version": labeller.version, "origin": "pseudo"})
+    return rows
+
+
+@dataclass
+class PrelabelResult:
+    labels: pd.DataFrame
+    frames: int
+    seconds: float
+    quality: dict | None
+
+    def summary(self) -> str:
+        counts = self.labels["cls"].value_counts().to_dict()
+        per_class = ", ".join(f"{counts.get(c, 0)} {c}" for c in CLASSES)
+        text = (f"prelabel: {self.frames} frames, {per_class} boxes in {self.seconds:.1f} s "
+                f"({self.frames / self.seconds if self.seconds else 0:.1f} frames/s)")
+        if self.quality:
+            q = self.quality["ball"]
+            text += f"; ball precision {q['precision']:.3f}, recall {q['recall']:.3f} at IoU 0.5 against the truth"
+        return text
+
+
+def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Path | None = None,
+             progress: bool = True) -> PrelabelResult:
+    """Label every frame of the store at ``frames_dir``; write the labels table to ``out``."""
+    start = time.perf_counter()
+    frames = store.FramesStore(frames_dir)
+    if len(frames) == 0:
+        raise InputError(frames_dir, "the frames store holds no frames")
+    labeller = make_labeller(config)
+    rows: list[dict] = []
+    batch: list[tuple[dict, np.ndarray]] = []
+    bar = tqdm(total=len(frames), desc="prelabel", unit="frame", disable=None if progress else True)
+
+    def flush() -> None:
+        for (meta, _), dets in zip(batch, labeller.label(batch)):
+            rows.extend(_rows(meta["frame_id"], dets, labeller, config))
+        bar.update(len(batch))
+        batch.clear()
+
+    for meta, rgb in frames.frames():
+        batch.append((meta, rgb))
+        if len(batch) >= config.batch_size:
+            flush()
+    flush()
+    bar.close()
+    labels = pd.DataFrame(rows, columns=schema.LABELS.names)
+    quality = ball_quality(labels, frames.index, store.read_table(truth_path, schema.TRUTH)) if truth_path else None
+    store.write_table(out, labels, schema.LABELS)
+    return PrelabelResult(labels, len(frames), time.perf_counter() - start, quality)
+
+
+def ball_quality(labels: pd.DataFrame, index: pd.DataFrame, truth: pd.DataFrame, iou: float = 0.5) -> dict:
+    """Ball precision / recall of the pseudo-labels at ``iou``, overall and per condition."""
+    truth = truth[(truth["cls"] == "ball") & truth["frame_id"].isin(index["frame_id"])]
+    balls = labels[labels["cls"] == "ball"]
+    by_frame_pred = {k: g for k, g in balls.groupby("frame_id")}
+    by_frame_truth = {k: g for k, g in truth.groupby("frame_id")}
+    totals: dict[str, list[int]] = {}
+    for frame_id, condition in zip(index["frame_id"], index["condition"].fillna("unknown")):
+        p = by_frame_pred.get(frame_id)
+        t = by_frame_truth.get(frame_id)
+        pb = p[["x1", "y1", "x2", "y2"]].to_numpy() if p is not None else np.zeros((0, 4))
+        ps = p["score"].to_numpy() if p is not None else np.zeros(0)
+        tb = t[["x1", "y1", "x2", "y2"]].to_numpy() if t is not None else np.zeros((0, 4))
+        counts = metrics.match_counts(pb, ps, tb, iou)
+        for key in ("all", condition):
+            acc = totals.setdefault(key, [0, 0, 0])
+            for i in range(3):
+                acc[i] += counts[i]
+
+    def rates(tp: int, fp: int, fn: int) -> dict:
+        return {"tp": tp, "fp": fp, "fn": fn, "precision": tp / (tp + fp) if tp + fp else 0.0,
+                "recall": tp / (tp + fn) if tp + fn else 0.0}
+
+    return {"iou": iou, "ball": rates(*totals.get("all", [0, 0, 0])),
+            "per_condition": {k: rates(*v) for k, v in sorted(totals.items()) if k != "all"}}

@@ -1,0 +1,67 @@
+"""Stage ``prelabel``: backends -> one labels table, thresholds, NMS, quality against truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import imaging, schema
+from pipeline.errors import InputError, ParamsError
+from pipeline.extract import ExtractConfig, extract
+from pipeline.params import build
+from pipeline.prelabel import PrelabelConfig, ball_quality, prelabel
+from pipeline.store import FramesStore, read_table
+
+
+@pytest.fixture
+def frames(tmp_path):
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    for i in range(3):
+        (folder / f"img{i}.png").write_bytes(imaging.encode_compressed(np.full((48, 64, 3), 90 + i, np.uint8), "png"))
+    extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
+    return tmp_path / "frames"
+
+
+def test_labels_backend_threshold_nms_and_schema(tmp_path, frames):
+    labels = tmp_path / "dets"
+    labels.mkdir()
+    (labels / "classes.txt").write_text("ball\nrobot\n")
+    # img0: two overlapping balls (NMS keeps the better) and a weak robot (below threshold).
+    (labels / "img0.txt").write_text("0 0.5 0.5 0.2 0.2 0.9\n0 0.51 0.5 0.2 0.2 0.6\n1 0.2 0.5 0.2 0.8 0.1\n")
+    (labels / "img2.txt").write_text("1 0.5 0.5 0.5 0.5\n")
+    config = PrelabelConfig(backend="labels", labels_path=str(labels), score_threshold=0.3)
+    result = prelabel(frames, tmp_path / "labels.parquet", config, progress=False)
+    table = read_table(tmp_path / "labels.parquet", schema.LABELS)
+    ids = FramesStore(frames).index["frame_id"].tolist()
+    assert table[["frame_id", "cls"]].values.tolist() == [[ids[0], "ball"], [ids[2], "robot"]]
+    ball = table.iloc[0]
+    assert (ball["x1"], ball["y1"], ball["x2"], ball["y2"], ball["score"]) == pytest.approx((25.6, 19.2, 38.4, 28.8, 0.9))
+    assert (ball["cx"], ball["cy"], ball["r"]) == pytest.approx((32.0, 24.0, (12.8 + 9.6) / 4))
+    assert np.isnan(table.iloc[1]["r"]) and set(table["origin"]) == {"pseudo"} and set(table["backend"]) == {"labels"}
+    assert result.frames == 3 and "1 ball, 1 robot" in result.summary()
+
+
+def test_ball_quality_per_condition():
+    index = pd.DataFrame({"frame_id": ["a", "b"], "condition": ["dusk", "indoor"]})
+    truth = pd.DataFrame({"frame_id": ["a", "b"], "cls": ["ball", "ball"], "x1": [0, 0], "y1": [0, 0],
+                          "x2": [10, 10], "y2": [10, 10]})
+    labels = pd.DataFrame({"frame_id": ["a", "b"], "cls": ["ball", "ball"], "x1": [0, 30], "y1": [0, 30],
+                           "x2": [10, 40], "y2": [10, 40], "score": [0.9, 0.8]})
+    q = ball_quality(labels, index, truth)
+    assert (q["ball"]["tp"], q["ball"]["fp"], q["ball"]["fn"]) == (1, 1, 1)
+    assert q["per_condition"]["dusk"]["recall"] == 1.0 and q["per_condition"]["indoor"]["precision"] == 0.0
+
+
+def test_bad_settings_and_inputs(tmp_path, frames):
+    with pytest.raises(ParamsError, match="backend: must be one of"):
+        build(PrelabelConfig, {"backend": "magic"}, "prelabel")
+    with pytest.raises(ParamsError, match="labels_path: backend 'labels' needs"):
+        build(PrelabelConfig, {"backend": "labels"}, "prelabel")
+    with pytest.raises(InputError, match="not a frames store"):
+        prelabel(tmp_path / "nothing", tmp_path / "l.parquet", PrelabelConfig(), progress=False)
+    with pytest.raises(InputError, match="no such file or folder"):
+        prelabel(frames, tmp_path / "l.parquet", PrelabelConfig(backend="labels", labels_path=str(tmp_path / "x")),
+                 progress=False)
+    assert not (tmp_path / "l.parquet").exists()
