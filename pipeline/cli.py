@@ -37,8 +37,12 @@ def _prelabel(args: argparse.Namespace) -> None:
     from pipeline.prelabel import PrelabelConfig, prelabel
 
     config = stage_config(PrelabelConfig, args.params, "prelabel", {"backend": args.backend})
+    from pipeline.prelabel import write_report
+
     result = prelabel(Path(args.frames), Path(args.out), config, Path(args.truth) if args.truth else None,
                       progress=not args.quiet)
+    if args.report:
+        write_report(result, config, Path(args.report))
     print(result.summary())
 
 
@@ -77,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="labels Parquet file (replaced atomically)")
     p.add_argument("--backend", help="override prelabel.backend")
     p.add_argument("--truth", help="ground-truth table (the simulator's) to measure pseudo-label quality")
+    p.add_argument("--report", metavar="DIR", help="write quality.json, report.md and scores.png here")
     p.set_defaults(run=_prelabel)
     return parser
 

@@ -125,6 +125,34 @@ def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Pa
     return PrelabelResult(labels, len(frames), time.perf_counter() - start, quality)
 
 
+def write_report(result: PrelabelResult, config: PrelabelConfig, directory: Path) -> None:
+    """``quality.json`` (DVC metrics), ``report.md`` and ``scores.png`` in ``directory``."""
+    from pipeline import plots
+
+    labels = result.labels
+    counts = {c: int((labels["cls"] == c).sum()) for c in CLASSES}
+    frames_with = {c: int(labels.loc[labels["cls"] == c, "frame_id"].nunique()) for c in CLASSES}
+    summary = {"backend": config.backend, "frames": result.frames, "boxes": counts, "frames_with": frames_with,
+               "score_threshold": config.score_threshold, "quality": result.quality}
+    directory.mkdir(parents=True, exist_ok=True)
+    store.write_json(directory / "quality.json", summary)
+    plots.score_histogram({c: labels.loc[labels["cls"] == c, "score"].tolist() for c in CLASSES},
+                          directory / "scores.png")
+    lines = [f"# Pseudo-labels ({config.backend})", "",
+             f"{result.frames} frames; score threshold {config.score_threshold}, NMS IoU {config.nms_iou}.", "",
+             "| class | boxes | frames with one |", "|---|---|---|"]
+    lines += [f"| {c} | {counts[c]} | {frames_with[c]} |" for c in CLASSES]
+    if result.quality:
+        q = result.quality
+        lines += ["", f"## Ball pseudo-labels against the ground truth (IoU >= {q['iou']})", "",
+                  "| condition | precision | recall | TP | FP | FN |", "|---|---|---|---|---|---|"]
+        for name, r in [("all", q["ball"]), *q["per_condition"].items()]:
+            lines.append(f"| {name} | {r['precision']:.3f} | {r['recall']:.3f} | {r['tp']} | {r['fp']} | {r['fn']} |")
+    lines += ["", "![scores](scores.png)", ""]
+    with store.atomic_file(directory / "report.md", "w") as f:
+        f.write("\n".join(lines))
+
+
 def ball_quality(labels: pd.DataFrame, index: pd.DataFrame, truth: pd.DataFrame, iou: float = 0.5) -> dict:
     """Ball precision / recall of the pseudo-labels at ``iou``, overall and per condition."""
     truth = truth[(truth["cls"] == "ball") & truth["frame_id"].isin(index["frame_id"])]

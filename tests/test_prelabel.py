@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -10,7 +12,7 @@ from pipeline import imaging, schema
 from pipeline.errors import InputError, ParamsError
 from pipeline.extract import ExtractConfig, extract
 from pipeline.params import build
-from pipeline.prelabel import PrelabelConfig, ball_quality, prelabel
+from pipeline.prelabel import PrelabelConfig, ball_quality, prelabel, write_report
 from pipeline.store import FramesStore, read_table
 
 
@@ -41,6 +43,11 @@ def test_labels_backend_threshold_nms_and_schema(tmp_path, frames):
     assert (ball["cx"], ball["cy"], ball["r"]) == pytest.approx((32.0, 24.0, (12.8 + 9.6) / 4))
     assert np.isnan(table.iloc[1]["r"]) and set(table["origin"]) == {"pseudo"} and set(table["backend"]) == {"labels"}
     assert result.frames == 3 and "1 ball, 1 robot" in result.summary()
+    write_report(result, config, tmp_path / "report")
+    summary = json.loads((tmp_path / "report" / "quality.json").read_text())
+    assert summary["boxes"] == {"ball": 1, "robot": 1} and summary["quality"] is None
+    assert (tmp_path / "report" / "scores.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| ball | 1 | 1 |" in (tmp_path / "report" / "report.md").read_text()
 
 
 def test_ball_quality_per_condition():
