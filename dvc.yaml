@@ -28,3 +28,35 @@ stages:
       - extract
     outs:
       - data/frames
+
+  prelabel:
+    desc: Pseudo-label every frame (ball, robot); ball precision / recall against the simulator's truth
+    cmd: python -m pipeline prelabel --frames data/frames --out data/labels/pseudo.parquet --truth data/sim/truth.parquet --report reports/prelabel
+    deps:
+      - data/frames
+      - data/sim/truth.parquet
+      - pipeline/prelabel.py
+      - pipeline/labelers
+      - pipeline/annotations
+      - pipeline/metrics.py
+    params:
+      - prelabel
+    outs:
+      - data/labels/pseudo.parquet
+      - reports/prelabel/report.md
+      - reports/prelabel/scores.png
+    metrics:
+      - reports/prelabel/quality.json:
+          cache: false
+
+  patches:
+    desc: Ball / no-ball 32x32 patches from the pseudo-labels (positives, random and hard negatives)
+    cmd: python -m pipeline patches --frames data/frames --labels data/labels/pseudo.parquet --out data/patches/pseudo
+    deps:
+      - data/frames
+      - data/labels/pseudo.parquet
+      - pipeline/patches.py
+    params:
+      - patches
+    outs:
+      - data/patches/pseudo

@@ -18,3 +18,22 @@ extract:
   level: 1
   workers: 0         # threads for decode/encode; 0 = one per CPU core
   shard_mb: 256
+
+prelabel:
+  backend: classical     # classical (no weights) or labels (existing YOLO txt / COCO JSON detections)
+  score_threshold: 0.6
+  nms_iou: 0.5
+  batch_size: 16
+  labels_path: ""        # backend labels: folder of YOLO txt files or a COCO JSON file
+  yolo_names: [ball, robot, goalpost, goalspot]   # class ids of YOLO txt files without a names file
+
+patches:
+  size: 32               # the model's input side
+  ball_share: 0.5        # ball diameter / patch side, jittered by share_jitter
+  share_jitter: 0.3
+  offset_jitter: 0.2     # ball centre shift from the patch centre (fraction of the side)
+  negatives_per_frame: 4
+  hard_fraction: 0.5     # negatives at ball-like blobs: line crossings, spots, feet, posts
+  max_overlap: 0.05
+  min_ball_radius: 2.0
+  seed: 0

@@ -46,6 +46,13 @@ def _prelabel(args: argparse.Namespace) -> None:
     print(result.summary())
 
 
+def _patches(args: argparse.Namespace) -> None:
+    from pipeline.patches import PatchesConfig, cut_patches
+
+    config = stage_config(PatchesConfig, args.params, "patches", {"seed": args.seed})
+    print(cut_patches(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet).summary())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -83,6 +90,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", help="ground-truth table (the simulator's) to measure pseudo-label quality")
     p.add_argument("--report", metavar="DIR", help="write quality.json, report.md and scores.png here")
     p.set_defaults(run=_prelabel)
+
+    p = sub.add_parser("patches", help="ball / no-ball patches from frames and any labels table",
+                       description="Cut positives around every labelled ball (jittered scale and offset, "
+                                   "x/y/r normalised) and random + hard negatives; write Parquet and a contact sheet.")
+    p.add_argument("--frames", required=True, help="frames store folder")
+    p.add_argument("--labels", required=True, help="labels Parquet file (pseudo or refined)")
+    p.add_argument("--out", required=True, help="patches folder (replaced atomically)")
+    p.add_argument("--seed", type=int, help="override patches.seed")
+    p.set_defaults(run=_patches)
     return parser
 
 

@@ -75,6 +75,31 @@ LABELS = pa.schema(
     ]
 )
 
+# Ball / no-ball patches: fixed-size RGB crops (raw uint8 bytes, ``size`` x ``size`` x 3) with
+# the ball's position normalised to the patch side, and everything needed to group or split
+# them without leaking frames (source log, camera, condition, frame id).
+PATCHES = pa.schema(
+    [
+        ("patch_id", pa.string()),  # f"{frame_id}_{kind}_{index}"
+        ("frame_id", pa.string()),
+        ("source", pa.string()),
+        ("camera", pa.string()),
+        ("condition", pa.string()),
+        ("label", pa.int8()),  # 1 ball, 0 no ball
+        ("kind", pa.string()),  # positive / random / hard
+        ("x", pa.float32()),  # ball centre and radius as fractions of the patch side (NaN: no ball)
+        ("y", pa.float32()),
+        ("r", pa.float32()),
+        ("cut_by_border", pa.bool_()),  # the ball's circle crosses the frame border
+        ("window_x", pa.float32()),  # the crop in frame pixels: left, top, side
+        ("window_y", pa.float32()),
+        ("window_size", pa.float32()),
+        ("origin", pa.string()),  # labels that produced it: pseudo / refined
+        ("size", pa.int32()),
+        ("pixels", pa.binary()),
+    ]
+)
+
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 

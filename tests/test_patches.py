@@ -1,0 +1,118 @@
+"""Stage ``patches``: geometry of positives, negatives away from balls, bad label tables."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import imaging, schema
+from pipeline.errors import InputError
+from pipeline.extract import ExtractConfig, extract
+from pipeline.patches import PatchesConfig, check_labels, cut_frame, cut_patches, patch_pixels, read_patches
+from pipeline.store import FramesStore, write_table
+
+META = {"frame_id": "f_upper_000001", "source": "f", "camera": "upper", "condition": "indoor"}
+
+
+def ball_frame(cx: float, cy: float, r: float, size=(480, 640)) -> np.ndarray:
+    """Green frame with a white disc whose left half is black: position and radius are visible."""
+    img = np.zeros((*size, 3), np.uint8)
+    img[:] = (40, 140, 40)
+    yy, xx = np.mgrid[0:size[0], 0:size[1]]
+    inside = (xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2 <= r * r
+    img[inside] = 255
+    img[inside & (xx + 0.5 < cx)] = 0
+    return img
+
+
+def label_rows(balls, origin="pseudo"):
+    rows = [{"frame_id": META["frame_id"], "cls": "ball", "x1": cx - r, "y1": cy - r, "x2": cx + r, "y2": cy + r,
+             "cx": cx, "cy": cy, "r": r, "score": 1.0, "backend": "test", "backend_version": "0", "origin": origin}
+            for cx, cy, r in balls]
+    return pd.DataFrame(rows, columns=schema.LABELS.names)
+
+
+def test_positive_geometry_matches_the_ball(tmp_path):
+    cx, cy, r = 300.0, 200.0, 20.0
+    rgb = ball_frame(cx, cy, r)
+    config = PatchesConfig(negatives_per_frame=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        [row] = cut_frame(META, rgb, label_rows([(cx, cy, r)]), config, rng)
+        side = row["window_size"]
+        assert row["label"] == 1 and not row["cut_by_border"]
+        assert row["x"] == pytest.approx((cx - row["window_x"]) / side)
+        assert row["r"] == pytest.approx(r / side)
+        share = 2 * row["r"]
+        assert config.ball_share * 0.7 - 1e-9 <= share <= config.ball_share * 1.3 + 1e-9
+        # The pixels agree: the disc is bright/dark where (x, y, r) says, carpet outside.
+        patch = patch_pixels(row).astype(int)
+        s = row["size"]
+        px, py, pr = row["x"] * s, row["y"] * s, row["r"] * s
+        assert patch[int(py), min(s - 1, int(px + pr * 0.5))].min() > 200  # right half: white
+        assert patch[int(py), max(0, int(px - pr * 0.5))].max() < 60  # left half: black
+        corner = (0 if px > s / 2 else s - 1, 0 if py > s / 2 else s - 1)
+        if math.hypot(corner[0] - px, corner[1] - py) > pr + 2:
+            assert tuple(patch[corner[1], corner[0]]) == (40, 140, 40)
+
+
+def test_ball_cut_by_the_border_is_flagged_and_the_window_stays_inside():
+    rgb = ball_frame(5.0, 100.0, 15.0)
+    [row] = cut_frame(META, rgb, label_rows([(5.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
+                      np.random.default_rng(1))
+    assert row["cut_by_border"] and row["window_x"] == 0.0
+    assert 0 < row["x"] < 0.5
+
+
+def test_negatives_never_cover_a_ball():
+    balls = [(100.0, 100.0, 12.0), (400.0, 300.0, 30.0), (600.0, 50.0, 8.0)]
+    rgb = ball_frame(*balls[0])
+    for x in (50, 250, 500):  # field lines and their crossings: where hard negatives come from
+        rgb[:, x:x + 5] = 255
+    for y in (150, 420):
+        rgb[y:y + 5, :] = 255
+    rows = cut_frame(META, rgb, label_rows(balls), PatchesConfig(negatives_per_frame=40, max_overlap=0.0),
+                     np.random.default_rng(2))
+    negatives = [r for r in rows if r["label"] == 0]
+    kinds = [r["kind"] for r in negatives]
+    assert len(negatives) == 40 and kinds.count("hard") >= 5 and kinds.count("random") >= 20
+    for n in negatives:
+        x0, y0, s = n["window_x"], n["window_y"], n["window_size"]
+        for cx, cy, r in balls:
+            assert x0 + s <= cx - r or x0 >= cx + r or y0 + s <= cy - r or y0 >= cy + r
+
+
+def test_cut_patches_end_to_end_and_deterministic(tmp_path):
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    balls = [(320.0, 240.0, 25.0), (100.0, 400.0, 10.0)]
+    for i, ball in enumerate(balls):
+        (folder / f"img{i}.png").write_bytes(imaging.encode_compressed(ball_frame(*ball), "png"))
+    extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
+    ids = FramesStore(tmp_path / "frames").index["frame_id"].tolist()
+    labels = pd.concat([label_rows([b]).assign(frame_id=f) for f, b in zip(ids, balls)], ignore_index=True)
+    write_table(tmp_path / "labels.parquet", labels, schema.LABELS)
+    outs = []
+    for run in range(2):
+        out = tmp_path / f"patches{run}"
+        result = cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", out, PatchesConfig(), progress=False)
+        outs.append((out / "patches.parquet").read_bytes())
+    assert outs[0] == outs[1]
+    table = read_patches(tmp_path / "patches0")
+    assert result.counts["positive"] == 2 and (table["label"] == 0).sum() == 2 * 4
+    assert set(table["origin"]) == {"pseudo"} and (tmp_path / "patches0" / "contact_sheet.png").is_file()
+
+
+def test_bad_label_tables_name_the_row():
+    index = pd.DataFrame({"frame_id": [META["frame_id"]], "width": [640], "height": [480]})
+    good = label_rows([(100.0, 100.0, 10.0)])
+    check_labels(good, index, "labels.parquet")
+    with pytest.raises(InputError, match=r"labels\.parquet: row 0: frame id 'nope' is not in the frames store"):
+        check_labels(good.assign(frame_id="nope"), index, "labels.parquet")
+    with pytest.raises(InputError, match="row 0: box has non-positive size"):
+        check_labels(good.assign(x2=50.0), index, "labels.parquet")
+    with pytest.raises(InputError, match=r"row 0: box .* lies outside its 640x480 image"):
+        check_labels(good.assign(x2=700.0), index, "labels.parquet")
