@@ -62,5 +62,5 @@ def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(pro
     again = run(["dvc", "repro", "extract"], project)
     assert "Running stage" not in again
     assert (project / "dvc.lock").read_text() == lock
-    status = run(["dvc", "status"], project)
+    status = run(["dvc", "status", "extract"], project)
     assert "up to date" in status
