@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -116,3 +117,26 @@ def test_bad_label_tables_name_the_row():
         check_labels(good.assign(x2=50.0), index, "labels.parquet")
     with pytest.raises(InputError, match=r"row 0: box .* lies outside its 640x480 image"):
         check_labels(good.assign(x2=700.0), index, "labels.parquet")
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+@pytest.mark.skipif(not (SHARED / "data").is_dir(), reason="../shared/data (real NAO frames) is not here")
+def test_real_frames_labels_to_patches_every_positive_holds_its_ball(tmp_path):
+    from pipeline.prelabel import PrelabelConfig, prelabel
+
+    root = SHARED / "data" / "spl-roboeireann"
+    extract([root / "images"], tmp_path / "frames", ExtractConfig(), progress=False)
+    config = PrelabelConfig(backend="labels", labels_path=str(root / "labels"), score_threshold=0.0)
+    prelabel(tmp_path / "frames", tmp_path / "labels.parquet", config, progress=False)
+    cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", tmp_path / "patches", PatchesConfig(), progress=False)
+    patches = read_patches(tmp_path / "patches")
+    positives = patches[patches["label"] == 1]
+    assert len(positives) == 261  # every labelled ball of the dataset (none smaller than 2 px)
+    assert positives["x"].between(0, 1).all() and positives["y"].between(0, 1).all()
+    # The ball's circle lies inside its window (up to the part cut off by the frame border).
+    inside = positives[~positives["cut_by_border"]]
+    assert ((inside["x"] - inside["r"] >= -0.02) & (inside["x"] + inside["r"] <= 1.02)
+            & (inside["y"] - inside["r"] >= -0.02) & (inside["y"] + inside["r"] <= 1.02)).all()
+    assert (patches["label"] == 0).sum() == 4 * 291
