@@ -113,36 +113,53 @@ def _overlap(x0: float, y0: float, side: float, balls: np.ndarray) -> float:
 
 
 def hard_candidates(rgb: np.ndarray, limit: int = 40) -> np.ndarray:
-    """Centres and radii (N, 3) of ball-like blobs: scale-normalised Laplacian extrema on the
-    grey image at a few scales (line crossings, spots, feet, posts all respond)."""
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    small = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    """Centres and radii (N, 3) of ball-like blobs: scale-normalised Laplacian extrema of the
+    grey image at three scales (line crossings, spots, feet, posts all respond). Works on a
+    quarter-size image: the blobs of interest are 5-60 px, and this runs once per frame."""
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    factor = 4 if min(grey.shape) >= 240 else 2
+    small = cv2.resize(grey, (grey.shape[1] // factor, grey.shape[0] // factor),
+                       interpolation=cv2.INTER_AREA).astype(np.float32)
     found = []
-    for sigma in (2.0, 4.0, 8.0):
+    kernel = np.ones((5, 5), np.uint8)
+    for sigma in (1.0, 2.0, 4.0):
         blur = cv2.GaussianBlur(small, (0, 0), sigma)
-        log = np.abs(cv2.Laplacian(blur, cv2.CV_32F)) * sigma * sigma
-        peaks = (log == cv2.dilate(log, np.ones((7, 7), np.uint8))) & (log > np.percentile(log, 99.0))
-        ys, xs = np.nonzero(peaks)
-        for x, y in zip(xs, ys):
-            found.append((float(log[y, x]), 2 * x + 1, 2 * y + 1, 2 * sigma * math.sqrt(2)))
+        log = np.abs(cv2.Laplacian(blur, cv2.CV_32F)) * (sigma * sigma)
+        flat = log.ravel()
+        floor = np.partition(flat, int(0.99 * (flat.size - 1)))[int(0.99 * (flat.size - 1))]
+        ys, xs = np.nonzero((log == cv2.dilate(log, kernel)) & (log > floor))
+        radius = factor * sigma * math.sqrt(2)
+        found.extend((float(log[y, x]), factor * (x + 0.5), factor * (y + 0.5), radius) for x, y in zip(xs, ys))
     found.sort(reverse=True)
     return np.array([f[1:] for f in found[:limit]], np.float64).reshape(-1, 3)
 
 
-def cut_frame(meta: dict, rgb: np.ndarray, labels: pd.DataFrame, config: PatchesConfig,
-              rng: np.random.Generator) -> list[dict]:
-    """All patches of one frame (positives for its balls, then negatives)."""
-    height, width = rgb.shape[:2]
+BALL_COLUMNS = ["x1", "y1", "x2", "y2", "cx", "cy", "r"]
+
+
+def frame_balls(labels: pd.DataFrame) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Per frame id: its ball rows as an (N, 7) array (x1 y1 x2 y2 cx cy r) and their origins.
+    Done once per table, so the per-frame work touches no DataFrame."""
     balls = labels[labels["cls"] == "ball"]
-    ball_boxes = balls[["x1", "y1", "x2", "y2"]].to_numpy(np.float64)
+    return {frame_id: (group[BALL_COLUMNS].to_numpy(np.float64), group["origin"].tolist())
+            for frame_id, group in balls.groupby("frame_id", sort=False)}
+
+
+def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str], config: PatchesConfig,
+              rng: np.random.Generator, origin: str = "pseudo") -> list[dict]:
+    """All patches of one frame: positives for its ``balls`` (rows of :data:`BALL_COLUMNS`,
+    with the labels' ``origins``), then negatives, which carry ``origin``."""
+    height, width = rgb.shape[:2]
+    balls = np.asarray(balls, np.float64).reshape(-1, 7)
+    ball_boxes = balls[:, :4]
     rows: list[dict] = []
     condition = meta.get("condition")
     base = {"frame_id": meta["frame_id"], "source": meta["source"], "camera": meta["camera"],
             "condition": None if condition is None or pd.isna(condition) else condition, "size": config.size}
     radii = []
-    for i, ball in enumerate(balls.itertuples()):
-        cx, cy, r = (ball.cx, ball.cy, ball.r) if not math.isnan(ball.r) else (
-            (ball.x1 + ball.x2) / 2, (ball.y1 + ball.y2) / 2, ((ball.x2 - ball.x1) + (ball.y2 - ball.y1)) / 4)
+    for i, (x1, y1, x2, y2, cx, cy, r) in enumerate(balls):
+        if math.isnan(r):  # no circle in the labels: the one inscribed in the box
+            cx, cy, r = (x1 + x2) / 2, (y1 + y2) / 2, ((x2 - x1) + (y2 - y1)) / 4
         if r < config.min_ball_radius:
             continue
         share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
@@ -153,9 +170,8 @@ def cut_frame(meta: dict, rgb: np.ndarray, labels: pd.DataFrame, config: Patches
         rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i}", "label": 1, "kind": "positive",
                      "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,
                      "cut_by_border": bool(cx - r < 0 or cy - r < 0 or cx + r > width or cy + r > height),
-                     "window_x": x0, "window_y": y0, "window_size": side, "origin": ball.origin,
+                     "window_x": x0, "window_y": y0, "window_size": side, "origin": origins[i],
                      "pixels": _crop(rgb, x0, y0, side, config.size).tobytes()})
-    origin = labels["origin"].iloc[0] if len(labels) else meta.get("_origin", "pseudo")
     n_hard = int(round(config.negatives_per_frame * config.hard_fraction))
     candidates = hard_candidates(rgb) if n_hard else np.zeros((0, 3))
     rng.shuffle(candidates)
@@ -207,8 +223,8 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
         raise InputError(frames_dir, "the frames store holds no frames")
     labels = store.read_table(labels_path, schema.LABELS)
     check_labels(labels, frames.index, Path(labels_path))
-    by_frame = {k: g for k, g in labels.groupby("frame_id")}
-    empty = labels.iloc[0:0]
+    by_frame = frame_balls(labels)
+    no_balls = (np.zeros((0, 7)), [])
     origin = labels["origin"].iloc[0] if len(labels) else "pseudo"
     counts: dict[str, int] = {}
     with store.atomic_dir(out) as tmp:
@@ -220,8 +236,8 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
                 # One generator per frame, seeded by (seed, frame id): a frame's patches do not
                 # depend on which other frames are in the store.
                 seed = np.random.SeedSequence([config.seed, *meta["frame_id"].encode()])
-                rows = cut_frame({**meta, "_origin": origin}, rgb, by_frame.get(meta["frame_id"], empty), config,
-                                 np.random.default_rng(seed))
+                balls, origins = by_frame.get(meta["frame_id"], no_balls)
+                rows = cut_frame(meta, rgb, balls, origins, config, np.random.default_rng(seed), origin)
                 for row in rows:
                     counts[row["kind"]] = counts.get(row["kind"], 0) + 1
                 if rows:

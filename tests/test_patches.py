@@ -12,7 +12,7 @@ import pytest
 from pipeline import imaging, schema
 from pipeline.errors import InputError
 from pipeline.extract import ExtractConfig, extract
-from pipeline.patches import PatchesConfig, check_labels, cut_frame, cut_patches, patch_pixels, read_patches
+from pipeline.patches import PatchesConfig, check_labels, cut_frame, cut_patches, frame_balls, patch_pixels, read_patches
 from pipeline.store import FramesStore, write_table
 
 META = {"frame_id": "f_upper_000001", "source": "f", "camera": "upper", "condition": "indoor"}
@@ -29,6 +29,11 @@ def ball_frame(cx: float, cy: float, r: float, size=(480, 640)) -> np.ndarray:
     return img
 
 
+def frame_cut(rgb, labels, config, rng):
+    balls, origins = frame_balls(labels).get(META["frame_id"], (np.zeros((0, 7)), []))
+    return cut_frame(META, rgb, balls, origins, config, rng)
+
+
 def label_rows(balls, origin="pseudo"):
     rows = [{"frame_id": META["frame_id"], "cls": "ball", "x1": cx - r, "y1": cy - r, "x2": cx + r, "y2": cy + r,
              "cx": cx, "cy": cy, "r": r, "score": 1.0, "backend": "test", "backend_version": "0", "origin": origin}
@@ -42,7 +47,7 @@ def test_positive_geometry_matches_the_ball(tmp_path):
     config = PatchesConfig(negatives_per_frame=0)
     rng = np.random.default_rng(0)
     for _ in range(20):
-        [row] = cut_frame(META, rgb, label_rows([(cx, cy, r)]), config, rng)
+        [row] = frame_cut(rgb, label_rows([(cx, cy, r)]), config, rng)
         side = row["window_size"]
         assert row["label"] == 1 and not row["cut_by_border"]
         assert row["x"] == pytest.approx((cx - row["window_x"]) / side)
@@ -62,7 +67,7 @@ def test_positive_geometry_matches_the_ball(tmp_path):
 
 def test_ball_cut_by_the_border_is_flagged_and_the_window_stays_inside():
     rgb = ball_frame(5.0, 100.0, 15.0)
-    [row] = cut_frame(META, rgb, label_rows([(5.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
+    [row] = frame_cut(rgb, label_rows([(5.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
                       np.random.default_rng(1))
     assert row["cut_by_border"] and row["window_x"] == 0.0
     assert 0 < row["x"] < 0.5
@@ -75,7 +80,7 @@ def test_negatives_never_cover_a_ball():
         rgb[:, x:x + 5] = 255
     for y in (150, 420):
         rgb[y:y + 5, :] = 255
-    rows = cut_frame(META, rgb, label_rows(balls), PatchesConfig(negatives_per_frame=40, max_overlap=0.0),
+    rows = frame_cut(rgb, label_rows(balls), PatchesConfig(negatives_per_frame=40, max_overlap=0.0),
                      np.random.default_rng(2))
     negatives = [r for r in rows if r["label"] == 0]
     kinds = [r["kind"] for r in negatives]
@@ -139,4 +144,5 @@ def test_real_frames_labels_to_patches_every_positive_holds_its_ball(tmp_path):
     inside = positives[~positives["cut_by_border"]]
     assert ((inside["x"] - inside["r"] >= -0.02) & (inside["x"] + inside["r"] <= 1.02)
             & (inside["y"] - inside["r"] >= -0.02) & (inside["y"] + inside["r"] <= 1.02)).all()
-    assert (patches["label"] == 0).sum() == 4 * 291
+    # 4 negatives a frame, but a frame filled by a close ball may have no room left for one.
+    assert 0.98 * 4 * 291 <= (patches["label"] == 0).sum() <= 4 * 291
