@@ -142,7 +142,9 @@ def write_report(result: PrelabelResult, config: PrelabelConfig, directory: Path
              f"{result.frames} frames; score threshold {config.score_threshold}, NMS IoU {config.nms_iou}.", "",
              "| class | boxes | frames with one |", "|---|---|---|"]
     lines += [f"| {c} | {counts[c]} | {frames_with[c]} |" for c in CLASSES]
-    if result.quality:
+    if result.quality is None:
+        lines += ["", "No ground truth for these frames: pseudo-label quality not measured."]
+    else:
         q = result.quality
         lines += ["", f"## Ball pseudo-labels against the ground truth (IoU >= {q['iou']})", "",
                   "| condition | precision | recall | TP | FP | FN |", "|---|---|---|---|---|---|"]
@@ -153,8 +155,11 @@ def write_report(result: PrelabelResult, config: PrelabelConfig, directory: Path
         f.write("\n".join(lines))
 
 
-def ball_quality(labels: pd.DataFrame, index: pd.DataFrame, truth: pd.DataFrame, iou: float = 0.5) -> dict:
-    """Ball precision / recall of the pseudo-labels at ``iou``, overall and per condition."""
+def ball_quality(labels: pd.DataFrame, index: pd.DataFrame, truth: pd.DataFrame, iou: float = 0.5) -> dict | None:
+    """Ball precision / recall of the pseudo-labels at ``iou``, overall and per condition;
+    None when the truth covers none of these frames (your own logs against the demo's truth)."""
+    if not truth["frame_id"].isin(index["frame_id"]).any():
+        return None
     truth = truth[(truth["cls"] == "ball") & truth["frame_id"].isin(index["frame_id"])]
     balls = labels[labels["cls"] == "ball"]
     by_frame_pred = {k: g for k, g in balls.groupby("frame_id")}

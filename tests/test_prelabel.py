@@ -59,6 +59,7 @@ def test_ball_quality_per_condition():
     q = ball_quality(labels, index, truth)
     assert (q["ball"]["tp"], q["ball"]["fp"], q["ball"]["fn"]) == (1, 1, 1)
     assert q["per_condition"]["dusk"]["recall"] == 1.0 and q["per_condition"]["indoor"]["precision"] == 0.0
+    assert ball_quality(labels, index.assign(frame_id=["c", "d"]), truth) is None  # truth of other frames
 
 
 def test_bad_settings_and_inputs(tmp_path, frames):
