@@ -14,7 +14,9 @@ Needs no weights, so the demo pipeline runs anywhere. The algorithm, per frame:
    circle candidates (a ball sitting on a thinner line still peaks at its centre). Each one is
    refined at full resolution in a small ROI (inscribed circle of the non-field blob) and
    scored by black-and-white contrast, dark-patch share, low chroma, fill of the circle and
-   how little of the surrounding ring is non-field (roundness / isolation).
+   how little of the surrounding ring is non-field (roundness / isolation). Version 2 drops
+   circles under ``min_scored_radius``, discs not clearly brighter than the field, and discs
+   whose dark patches touch only the rim (robot joints, shadows) rather than lying inside.
 5. Robots: large connected components of low-chroma non-field pixels (lines opened away) whose
    foot lies in the field region, scored by size and aspect ratio.
 """
@@ -35,7 +37,10 @@ from pipeline.labelers.base import Detection
 class ClassicalConfig:
     min_ball_radius: float = 3.0
     max_ball_radius: float = 70.0
-    score_threshold: float = 0.6  # sweep on demo + RoboEireann: 0.6 balances P and R
+    score_threshold: float = 0.6  # sweep on demo + RoboEireann: best demo F1 with RoboEireann P >= 0.6
+    min_scored_radius: float = 6.0  # refined circles smaller than this (px) are too ambiguous to score
+    min_ball_brightness: float = 1.6  # the ball's white (p92 of the disc) relative to the field median
+    min_inner_dark: float = 0.05  # dark-patch share of the inner 0.6 r disc (patches enclosed, not on the rim)
     max_balls: int = 3  # per frame
     work_width: int = 160  # width of the downscaled segmentation image
     field_dark_ratio: float = 0.45  # field pixels are at least this bright relative to the field median
@@ -112,7 +117,7 @@ def _ramp(x: float, lo: float, hi: float) -> float:
 
 class ClassicalLabeller:
     name = "classical"
-    version = "1"
+    version = "2"
 
     def __init__(self, config: ClassicalConfig | None = None):
         self.config = config or ClassicalConfig()
@@ -254,7 +259,15 @@ class ClassicalLabeller:
             * _ramp(bright, 0.9, 1.5)
             * _ramp(white_dist, 0.5 * field.tol, 1.5 * field.tol)
         )
-        score = float(np.clip(score, 0.0, 1.0)) ** 0.5
+        if r_ref < cfg.min_scored_radius or bright < cfg.min_ball_brightness:
+            return None
+        # pentagon pattern: dark patches must also lie inside the disc, not only on its rim
+        # (robot joints, shadows and line crossings are dark at one side of a white blob)
+        inner = d2 <= (0.6 * r_ref) ** 2
+        if float((s[inner] < 0.5 * p90).mean()) < cfg.min_inner_dark:
+            return None
+        # monotone remap (sqrt, then ^0.737) so the best operating point sits at the 0.6 threshold
+        score = float(np.clip(score, 0.0, 1.0)) ** 0.3685
         gcx, gcy = x0 + ccx, y0 + ccy
         bx1, by1 = max(0.0, gcx - r_ref), max(0.0, gcy - r_ref)
         bx2, by2 = min(float(W), gcx + r_ref), min(float(H), gcy + r_ref)

@@ -16,9 +16,10 @@ SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 ROBO = SHARED / "data" / "spl-roboeireann"
 
 # Measured (version 1): sim recall 0.60, precision 0.49; RoboEireann subset recall 0.48.
-RECALL_FLOOR = 0.45
-PRECISION_FLOOR = 0.3
-ROBO_RECALL_FLOOR = 0.3
+# Measured (version 2): sim recall 0.86, precision 0.60; RoboEireann subset recall 0.49.
+RECALL_FLOOR = 0.7
+PRECISION_FLOOR = 0.45
+ROBO_RECALL_FLOOR = 0.35
 
 
 def _iou(a, b) -> float:
