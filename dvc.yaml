@@ -39,6 +39,9 @@ stages:
       - pipeline/labelers
       - pipeline/annotations
       - pipeline/metrics.py
+      - pipeline/plots.py
+      - pipeline/store.py
+      - pipeline/schema.py
     params:
       - prelabel
     outs:
@@ -56,6 +59,8 @@ stages:
       - data/frames
       - data/labels/pseudo.parquet
       - pipeline/patches.py
+      - pipeline/store.py
+      - pipeline/schema.py
     params:
       - patches
     outs:

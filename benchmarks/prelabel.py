@@ -19,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline import schema  # noqa: E402
 from pipeline.labelers.classical import ClassicalLabeller  # noqa: E402
 from pipeline.patches import PatchesConfig, cut_frame, frame_balls  # noqa: E402
 from pipeline.prelabel import PrelabelConfig, _rows  # noqa: E402
@@ -51,8 +52,7 @@ def main() -> None:
     tables = []
     for i, dets in enumerate(detections):
         rows = _rows(f"f{i}", dets, labeller, config)
-        tables.append(pd.DataFrame(rows, columns=["frame_id", "cls", "x1", "y1", "x2", "y2", "cx", "cy", "r", "score",
-                                                  "backend", "backend_version", "origin"]))
+        tables.append(pd.DataFrame(rows, columns=schema.LABELS.names))
     rng = np.random.default_rng(0)
     start = time.perf_counter()  # as the stage does it: the label table split once, then per frame
     balls = frame_balls(pd.concat(tables, ignore_index=True))

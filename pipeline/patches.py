@@ -82,16 +82,14 @@ def check_labels(labels: pd.DataFrame, index: pd.DataFrame, path: Path) -> None:
 def _crop(rgb: np.ndarray, x0: float, y0: float, side: float, size: int) -> np.ndarray:
     """The square window (x0, y0, side) of the frame resampled to size x size (borders replicated)."""
     scale = size / side
-    m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float64)
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     if scale < 1:  # INTER_AREA is not supported by warpAffine: resize the bounding crop instead
         ix0, iy0 = int(math.floor(x0)), int(math.floor(y0))
         ix1, iy1 = int(math.ceil(x0 + side)), int(math.ceil(y0 + side))
         pad = max(0, -ix0, -iy0, ix1 - rgb.shape[1], iy1 - rgb.shape[0])
         src = cv2.copyMakeBorder(rgb, pad, pad, pad, pad, cv2.BORDER_REPLICATE) if pad else rgb
         piece = src[iy0 + pad: iy1 + pad, ix0 + pad: ix1 + pad]
-        out = cv2.resize(piece, (size, size), interpolation=interp)
-        return out
+        return cv2.resize(piece, (size, size), interpolation=cv2.INTER_AREA)
+    m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float64)
     return cv2.warpAffine(rgb, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 

@@ -15,7 +15,7 @@ from pipeline.store import atomic_file  # noqa: E402
 
 def save(fig, path: str | Path) -> None:
     buf = io.BytesIO()
-    # A fixed date in the metadata keeps the PNG byte-identical between runs.
+    # No "Software" tag (it names the matplotlib version): the PNG depends on the data only.
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
     plt.close(fig)
     with atomic_file(path) as f:

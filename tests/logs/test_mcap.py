@@ -7,7 +7,6 @@ from __future__ import annotations
 import gc
 import hashlib
 import json
-import os
 import weakref
 from pathlib import Path
 
