@@ -20,12 +20,17 @@ extract:
   shard_mb: 256
 
 prelabel:
-  backend: classical     # classical (no weights) or labels (existing YOLO txt / COCO JSON detections)
+  backend: classical     # classical (no weights), yolo_world (the paper's; extra .[yolo-world]), or labels
   score_threshold: 0.6
   nms_iou: 0.5
   batch_size: 16
   labels_path: ""        # backend labels: folder of YOLO txt files or a COCO JSON file
   yolo_names: [ball, robot, goalpost, goalspot]   # class ids of YOLO txt files without a names file
+  weights: models/yolov8s-worldv2.pt   # backend yolo_world: a local checkpoint (nothing is downloaded)
+  prompts: {ball: [soccer ball], robot: [robot]}
+  clip_weights: ""       # local CLIP ViT-B-32.pt to set the prompts; empty: the checkpoint's own vocabulary
+  device: auto           # auto = CUDA when present, else CPU
+  image_size: 640
 
 patches:
   size: 32               # the model's input side

@@ -47,6 +47,9 @@ def _check(value, hint) -> bool:
     if origin is list:
         (item,) = typing.get_args(hint) or (typing.Any,)
         return isinstance(value, list) and all(_check(v, item) for v in value)
+    if origin is dict:
+        key, item = typing.get_args(hint) or (typing.Any, typing.Any)
+        return isinstance(value, dict) and all(_check(k, key) and _check(v, item) for k, v in value.items())
     if hint is float:
         return isinstance(value, (int, float)) and not isinstance(value, bool)
     if hint is int:
@@ -61,7 +64,8 @@ def build(cls, values: dict, section: str):
     """
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
-    problems = [f"{section}.{k}: unknown setting (known: {', '.join(sorted(fields))})" for k in values if k not in fields]
+    known = ", ".join(sorted(fields))
+    problems = [f"{section}.{k}: unknown setting (known: {known})" for k in values if k not in fields]
     typed = {}
     for name in fields & values.keys():
         if _check(values[name], hints[name]):

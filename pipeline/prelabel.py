@@ -21,7 +21,7 @@ from pipeline import metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.labelers.base import CLASSES, Detection, Labeller
 
-BACKENDS = ("classical", "labels")
+BACKENDS = ("classical", "labels", "yolo_world")
 
 
 @dataclass
@@ -34,6 +34,11 @@ class PrelabelConfig:
     batch_size: int = 16
     labels_path: str = ""  # backend "labels": a folder of YOLO txt files or a COCO JSON file
     yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
+    weights: str = "models/yolov8s-worldv2.pt"  # backend "yolo_world": local checkpoint
+    prompts: dict[str, list[str]] = field(default_factory=lambda: {"ball": ["soccer ball"], "robot": ["robot"]})
+    clip_weights: str = ""  # local CLIP ViT-B/32 file; empty: the checkpoint's own vocabulary
+    device: str = "auto"  # auto = CUDA when present, else CPU
+    image_size: int = 640
 
     def validate(self) -> list[str]:
         problems = []
@@ -45,6 +50,10 @@ class PrelabelConfig:
             problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
         if self.batch_size < 1:
             problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
+        if not self.prompts.get("ball"):
+            problems.append(f"prompts: needs at least one 'ball' prompt, got {self.prompts}")
+        if self.image_size < 32 or self.image_size % 32:
+            problems.append(f"image_size: must be a multiple of 32, got {self.image_size}")
         if self.backend == "labels" and not self.labels_path:
             problems.append("labels_path: backend 'labels' needs the folder or file of existing detections")
         return problems
@@ -55,6 +64,13 @@ def make_labeller(config: PrelabelConfig) -> Labeller:
         from pipeline.labelers.classical import ClassicalLabeller
 
         return ClassicalLabeller()
+    if config.backend == "yolo_world":
+        from pipeline.labelers.yolo_world import YoloWorldLabeller
+
+        return YoloWorldLabeller(Path(config.weights), config.prompts,
+                                 clip_weights=Path(config.clip_weights) if config.clip_weights else None,
+                                 device=config.device, image_size=config.image_size,
+                                 min_score=config.score_threshold, nms_iou=config.nms_iou)
     from pipeline.labelers.from_files import FileLabeller
 
     return FileLabeller(Path(config.labels_path), yolo_names=dict(enumerate(config.yolo_names)))
@@ -83,12 +99,16 @@ class PrelabelResult:
     frames: int
     seconds: float
     quality: dict | None
+    backend_version: str = ""
+    vocabulary: str = ""  # yolo_world: which vocabulary it used (CLIP prompts, saved, COCO)
 
     def summary(self) -> str:
         counts = self.labels["cls"].value_counts().to_dict()
         per_class = ", ".join(f"{counts.get(c, 0)} {c}" for c in CLASSES)
         text = (f"prelabel: {self.frames} frames, {per_class} boxes in {self.seconds:.1f} s "
                 f"({self.frames / self.seconds if self.seconds else 0:.1f} frames/s)")
+        if self.vocabulary:
+            text += f"; vocabulary: {self.vocabulary}"
         if self.quality:
             q = self.quality["ball"]
             text += f"; ball precision {q['precision']:.3f}, recall {q['recall']:.3f} at IoU 0.5 against the truth"
@@ -122,7 +142,8 @@ def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Pa
     labels = pd.DataFrame(rows, columns=schema.LABELS.names)
     quality = ball_quality(labels, frames.index, store.read_table(truth_path, schema.TRUTH)) if truth_path else None
     store.write_table(out, labels, schema.LABELS)
-    return PrelabelResult(labels, len(frames), time.perf_counter() - start, quality)
+    return PrelabelResult(labels, len(frames), time.perf_counter() - start, quality, labeller.version,
+                          getattr(labeller, "vocabulary", ""))
 
 
 def write_report(result: PrelabelResult, config: PrelabelConfig, directory: Path) -> None:
@@ -132,14 +153,17 @@ def write_report(result: PrelabelResult, config: PrelabelConfig, directory: Path
     labels = result.labels
     counts = {c: int((labels["cls"] == c).sum()) for c in CLASSES}
     frames_with = {c: int(labels.loc[labels["cls"] == c, "frame_id"].nunique()) for c in CLASSES}
-    summary = {"backend": config.backend, "frames": result.frames, "boxes": counts, "frames_with": frames_with,
-               "score_threshold": config.score_threshold, "quality": result.quality}
+    summary = {"backend": config.backend, "backend_version": result.backend_version,
+               "vocabulary": result.vocabulary or None, "frames": result.frames, "boxes": counts,
+               "frames_with": frames_with, "score_threshold": config.score_threshold, "quality": result.quality}
     directory.mkdir(parents=True, exist_ok=True)
     store.write_json(directory / "quality.json", summary)
     plots.score_histogram({c: labels.loc[labels["cls"] == c, "score"].tolist() for c in CLASSES},
                           directory / "scores.png")
     lines = [f"# Pseudo-labels ({config.backend})", "",
-             f"{result.frames} frames; score threshold {config.score_threshold}, NMS IoU {config.nms_iou}.", "",
+             f"{result.frames} frames; score threshold {config.score_threshold}, NMS IoU {config.nms_iou}; "
+             f"backend version {result.backend_version}"
+             + (f"; vocabulary: {result.vocabulary}" if result.vocabulary else "") + ".", "",
              "| class | boxes | frames with one |", "|---|---|---|"]
     lines += [f"| {c} | {counts[c]} | {frames_with[c]} |" for c in CLASSES]
     if result.quality is None:
