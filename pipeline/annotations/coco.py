@@ -2,7 +2,8 @@
 
 ``images`` give file names and sizes, ``annotations`` give ``bbox = [x, y, w, h]`` in pixels and
 optionally ``score``; ``categories`` name the classes. Quirks of real exports are accepted:
-string ids and ``iscrowd``, unused parent categories, images without annotations.
+string ids and ``iscrowd``, unused parent categories, images without annotations. Our writer adds
+``circle = [cx, cy, r]`` (pixels) for ball circles, which other tools ignore and this reader keeps.
 """
 
 from __future__ import annotations
@@ -10,11 +11,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pipeline.annotations.base import Box, ImageAnnotations
+from pipeline.annotations.base import Box, ImageAnnotations, label_set, pixel_boxes
 from pipeline.errors import InputError
+from pipeline.store import atomic_file
+
+FILE_NAME = "instances_default.json"  # the name CVAT and Datumaro give COCO exports
 
 
 def read_file(path: Path) -> list[ImageAnnotations]:
+    """Every image of the file (with or without boxes), in file order."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -46,9 +51,41 @@ def read_file(path: Path) -> list[ImageAnnotations]:
         if w <= 0 or h <= 0:
             raise InputError(path, f"{where}: bbox has non-positive size {bbox}")
         score = ann.get("score")
-        image.boxes.append(Box(label, x, y, x + w, y + h, float(score) if isinstance(score, (int, float)) else None,
-                               {"id": ann.get("id"), "iscrowd": str(ann.get("iscrowd", 0)) in ("1", "True", "true")}))
+        box = Box(label, x, y, x + w, y + h, float(score) if isinstance(score, (int, float)) else None,
+                  {"id": ann.get("id"), "iscrowd": str(ann.get("iscrowd", 0)) in ("1", "True", "true")})
+        circle = ann.get("circle")
+        if circle is not None:
+            if not (isinstance(circle, list) and len(circle) == 3 and all(isinstance(v, (int, float)) for v in circle)
+                    and circle[2] > 0):
+                raise InputError(path, f"{where}: circle must be [cx, cy, r] with r > 0, got {circle!r}")
+            box.cx, box.cy, box.r = map(float, circle)
+        image.boxes.append(box)
     return list(images.values())
+
+
+def write_file(path: Path, images: list[ImageAnnotations], labels: list[str] | None = None) -> Path:
+    """A COCO detection file (atomically): category ids from 1 in ``labels`` order, then the rest sorted."""
+    path = Path(path)
+    names = label_set(images, labels)
+    category = {name: i for i, name in enumerate(names, 1)}
+    out_images, annotations = [], []
+    for image_id, image in enumerate(images, 1):
+        out_images.append({"id": image_id, "file_name": image.name, "width": image.width, "height": image.height})
+        for box in pixel_boxes(image):
+            w, h = box.x2 - box.x1, box.y2 - box.y1
+            ann = {"id": len(annotations) + 1, "image_id": image_id, "category_id": category[box.label],
+                   "bbox": [box.x1, box.y1, w, h], "area": w * h, "iscrowd": 0, "segmentation": []}
+            if box.score is not None:
+                ann["score"] = box.score
+                ann["attributes"] = {"score": box.score}  # what CVAT's COCO importer keeps
+            if box.circle is not None:
+                ann["circle"] = list(box.circle)
+            annotations.append(ann)
+    data = {"images": out_images, "annotations": annotations,
+            "categories": [{"id": i, "name": name, "supercategory": ""} for name, i in category.items()]}
+    with atomic_file(path, "w") as f:
+        json.dump(data, f, indent=1)
+    return path
 
 
 def _int(value) -> int | None:

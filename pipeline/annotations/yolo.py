@@ -1,7 +1,8 @@
 """YOLO txt labels (Ultralytics, Roboflow, darknet exports): ``cls cx cy w h [conf]`` per line,
 normalised to the image size, or ``cls x1 y1 x2 y2 x3 y3 ...`` polygons (segmentation exports),
 whose bounding box is taken. Class names come from ``data.yaml`` / ``*.yaml`` (``names`` as a
-list or a dict) or ``classes.txt`` when the folder has one, else from the caller."""
+list or a dict) or ``classes.txt`` when the folder has one, else from the caller. The format has no
+image names, sizes or circles: the writer keeps the stems and the boxes (clipped to the image)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.annotations.base import Box, ImageAnnotations
+from pipeline.annotations.base import Box, ImageAnnotations, label_set
 from pipeline.errors import InputError
+from pipeline.store import atomic_dir, atomic_file
 
 
 def class_names(folder: Path) -> dict[int, str] | None:
@@ -89,3 +91,49 @@ def read_folder(folder: Path, names: dict[int, str] | None = None) -> list[Image
     if not out:
         raise InputError(folder, "no YOLO .txt label files found")
     return out
+
+
+def write_folder(out_dir: Path, images: list[ImageAnnotations], labels: list[str] | None = None) -> list[Path]:
+    """``labels/<stem>.txt`` per image (replacing the old folder) and ``data.yaml``; class ids follow
+    ``labels``, then the other labels sorted. Images go to ``images/``, which the caller writes."""
+    out_dir = Path(out_dir)
+    names = label_set(images, labels)
+    ids = {name: i for i, name in enumerate(names)}
+    stems: dict[str, str] = {}
+    written = []
+    with atomic_dir(out_dir / "labels") as tmp:
+        for image in images:
+            if image.stem in stems:
+                raise InputError(out_dir / "labels" / f"{image.stem}.txt", f"images {stems[image.stem]!r} and "
+                                 f"{image.name!r} share a file stem, so their YOLO label files would collide")
+            stems[image.stem] = image.name
+            (tmp / f"{image.stem}.txt").write_text("".join(_line(ids[b.label], b) for b in _fractions(image)))
+            written.append(out_dir / "labels" / f"{image.stem}.txt")
+    with atomic_file(out_dir / "data.yaml", "w") as f:
+        yaml.safe_dump({"path": ".", "train": "images", "val": "images", "nc": len(names), "names": names}, f,
+                       sort_keys=False)
+    return [out_dir / "data.yaml", *written]
+
+
+def _fractions(image: ImageAnnotations) -> list[Box]:
+    """The boxes as fractions clipped to the image; boxes wholly outside it are dropped."""
+    if image.normalized:
+        width, height = 1, 1
+    elif image.width is None or image.height is None:
+        raise ValueError(f"image {image.name!r}: width and height are needed to write it")
+    else:
+        width, height = image.width, image.height
+    out = []
+    for b in image.boxes:
+        x1, y1 = max(b.x1 / width, 0.0), max(b.y1 / height, 0.0)
+        x2, y2 = min(b.x2 / width, 1.0), min(b.y2 / height, 1.0)
+        if x2 > x1 and y2 > y1:
+            out.append(Box(b.label, x1, y1, x2, y2, b.score))
+    return out
+
+
+def _line(cls: int, b: Box) -> str:
+    numbers = [(b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2, b.x2 - b.x1, b.y2 - b.y1]
+    if b.score is not None:
+        numbers.append(b.score)
+    return f"{cls} " + " ".join(f"{v:.6f}" for v in numbers) + "\n"

@@ -9,7 +9,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from pipeline.annotations import coco, yolo
+from pipeline import annotations
 from pipeline.annotations.base import ImageAnnotations
 from pipeline.errors import InputError
 from pipeline.labelers.base import Detection
@@ -20,18 +20,8 @@ DEFAULT_CLASS_MAP = {"ball": "ball", "sports ball": "ball", "soccer ball": "ball
 
 
 def read_annotations(path: Path, yolo_names: dict[int, str] | None = None) -> list[ImageAnnotations]:
-    """A COCO JSON file, a folder holding one, or a folder of YOLO txt labels."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file or folder")
-    if path.is_file():
-        return coco.read_file(path)
-    if any(p.name != "classes.txt" for p in path.rglob("*.txt")):
-        return yolo.read_folder(path, yolo_names)
-    jsons = sorted(path.rglob("*.json"))
-    if len(jsons) == 1:
-        return coco.read_file(jsons[0])
-    raise InputError(path, f"expected YOLO .txt labels or one COCO .json file, found {len(jsons)} .json files")
+    """Any export :func:`pipeline.annotations.read` knows (YOLO, COCO, CVAT, Label Studio)."""
+    return annotations.read(path, yolo_names)
 
 
 def frame_key(meta: dict) -> str:
