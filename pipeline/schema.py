@@ -75,6 +75,11 @@ LABELS = pa.schema(
     ]
 )
 
+# The frames whose labels are final after refinement: reviewed by people, or unreviewed frames
+# that keep their pseudo-labels. Patches are cut from these frames only (a frame left out is
+# not "a frame with no ball").
+LABELLED_FRAMES = pa.schema([("frame_id", pa.string()), ("status", pa.string())])  # reviewed / unreviewed
+
 # Ball / no-ball patches: fixed-size RGB crops (raw uint8 bytes, ``size`` x ``size`` x 3) with
 # the ball's position normalised to the patch side, and everything needed to group or split
 # them without leaking frames (source log, camera, condition, frame id).

@@ -38,6 +38,21 @@ class Detection:
         return (self.x1 + self.x2) / 2, (self.y1 + self.y2) / 2, ((self.x2 - self.x1) + (self.y2 - self.y1)) / 4
 
 
+def ball_circle(x1: float, y1: float, x2: float, y2: float, width: int, height: int,
+                border: float = 1.0) -> tuple[float, float, float]:
+    """The ball circle of a box: inscribed, unless the box touches the image border, where the
+    ball is cut: then the radius is half the longer side and the centre sits that far from the
+    side the ball is still whole on (annotation tools give boxes, the patches need circles)."""
+    w, h = x2 - x1, y2 - y1
+    cut = {"left": x1 <= border, "right": x2 >= width - border, "top": y1 <= border, "bottom": y2 >= height - border}
+    if not any(cut.values()):
+        return (x1 + x2) / 2, (y1 + y2) / 2, (w + h) / 4
+    r = max(w, h) / 2
+    cx = x2 - r if cut["left"] and not cut["right"] else x1 + r if cut["right"] and not cut["left"] else (x1 + x2) / 2
+    cy = y2 - r if cut["top"] and not cut["bottom"] else y1 + r if cut["bottom"] and not cut["top"] else (y1 + y2) / 2
+    return cx, cy, r
+
+
 class Labeller(Protocol):
     """A pseudo-labelling backend. ``version`` names the model (a weights hash, a library
     version) so a label table says exactly what produced it."""

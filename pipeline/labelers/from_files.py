@@ -12,7 +12,7 @@ import numpy as np
 from pipeline import annotations
 from pipeline.annotations.base import ImageAnnotations
 from pipeline.errors import InputError
-from pipeline.labelers.base import Detection
+from pipeline.labelers.base import Detection, ball_circle
 
 # Export class names -> our classes; anything else (goal posts, spots, ...) is left out.
 DEFAULT_CLASS_MAP = {"ball": "ball", "sports ball": "ball", "soccer ball": "ball", "football": "ball",
@@ -67,7 +67,9 @@ class FileLabeller:
                 x1, y1 = max(0.0, box.x1), max(0.0, box.y1)
                 x2, y2 = min(float(width), box.x2), min(float(height), box.y2)
                 if x2 > x1 and y2 > y1:
-                    dets.append(Detection(cls, x1, y1, x2, y2, 1.0 if box.score is None else float(box.score)))
+                    circle = (box.circle or ball_circle(x1, y1, x2, y2, width, height)) if cls == "ball" else ()
+                    dets.append(Detection(cls, x1, y1, x2, y2, 1.0 if box.score is None else float(box.score),
+                                          *circle))
             out.append(dets)
         return out
 

@@ -1,0 +1,300 @@
+"""The manual-refinement round trip: pseudo-labels out to an annotation tool, refined labels back.
+
+:func:`export_labels` writes frames as image files and a label table in one of the annotation
+formats. :func:`import_labels` reads the refined export (format told from its content), matches
+its images to frames by file stem, and gives the final label table (``origin = refined``): a
+frame in the refined set replaces its pseudo-labels entirely (a deleted box is a correction, not
+missing data); a frame absent from it keeps its pseudo-labels only with ``keep_unreviewed``.
+:func:`audit` makes the refinement measurable: pseudo boxes kept, moved, deleted and added, and
+the pseudo-labels' precision and recall against the refined ones.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pipeline import annotations, metrics, schema, store
+from pipeline.annotations.base import Box, ImageAnnotations, SkippedShapes
+from pipeline.errors import InputError
+from pipeline.labelers.base import CLASSES, ball_circle
+from pipeline.labelers.from_files import frame_key
+
+IGNORE = "ignore"  # class_map value: a label that is neither ball nor robot (goal posts, spots)
+BOUNDS_TOLERANCE = 0.02  # boxes may overflow the image by this fraction of its side (tools clip late)
+
+
+@dataclass
+class RefineConfig:
+    """``refine`` section of params.yaml."""
+
+    refined: str = "data/sim/refined"  # the refined export: a file or folder in any of the four formats
+    keep_unreviewed: bool = False  # frames absent from the refined set keep their pseudo-labels
+    class_map: dict[str, str] = field(default_factory=lambda: {
+        "ball": "ball", "sports ball": "ball", "soccer ball": "ball", "robot": "robot", "nao": "robot",
+        "goalpost": IGNORE, "goal post": IGNORE, "goalspot": IGNORE, "penalty spot": IGNORE})
+    yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
+    moved_iou: float = 0.9  # audit: a pseudo box paired with a refined one below this IoU was moved
+    pair_iou: float = 0.1  # audit: below this IoU a pseudo and a refined box are different objects
+
+    def validate(self) -> list[str]:
+        problems = []
+        bad = {k: v for k, v in self.class_map.items() if v not in (*CLASSES, IGNORE)}
+        if bad:
+            problems.append(f"class_map: values must be one of {[*CLASSES, IGNORE]}, got {bad}")
+        if not 0 < self.pair_iou <= self.moved_iou <= 1:
+            problems.append(f"pair_iou / moved_iou: need 0 < pair_iou <= moved_iou <= 1, got {self.pair_iou}, "
+                            f"{self.moved_iou}")
+        return problems
+
+
+# ----------------------------------------------------------------------------------------- export
+
+def truth_as_labels(truth: pd.DataFrame, frame_ids: set[str]) -> pd.DataFrame:
+    """The simulator's truth of the frames ``frame_ids`` (it covers every image of a log) as a
+    label table (score 1), so the demo exports it as the 'refined' set."""
+    rows = truth[truth["cls"].isin(CLASSES) & truth["frame_id"].isin(frame_ids)].copy()
+    rows["score"] = 1.0
+    rows["backend"] = "simulator"
+    rows["backend_version"] = ""
+    rows["origin"] = "refined"
+    return rows[schema.LABELS.names].reset_index(drop=True)
+
+
+def export_labels(frames_dir: Path, labels: pd.DataFrame, fmt: str, out: Path, *, images: bool = True,
+                  progress: bool = True) -> dict:
+    """Every frame of the store and its labels in ``fmt`` under ``out`` (replaced atomically);
+    the frames as PNG files under ``out/images`` unless ``images`` is false."""
+    if fmt not in annotations.FORMATS:
+        raise InputError(out, f"unknown format {fmt!r}; expected one of {', '.join(annotations.FORMATS)}")
+    frames = store.FramesStore(frames_dir)
+    if len(frames) == 0:
+        raise InputError(frames_dir, "the frames store holds no frames")
+    index = frames.index
+    unknown = set(labels["frame_id"]) - set(index["frame_id"])
+    if unknown:
+        raise InputError(frames_dir, f"{len(unknown)} labelled frames are not in the store, e.g. {sorted(unknown)[:3]}")
+    names = _export_names(index, frames_dir)
+    by_frame = {k: g for k, g in labels.groupby("frame_id")}
+    exported = []
+    for meta in index.to_dict("records"):
+        rows = by_frame.get(meta["frame_id"])
+        boxes = [] if rows is None else [_box(r) for r in rows.to_dict("records")]
+        exported.append(ImageAnnotations(names[meta["frame_id"]], boxes, int(meta["width"]), int(meta["height"])))
+    with store.atomic_dir(out) as tmp:
+        annotations.write(fmt, tmp, exported, labels=list(CLASSES))
+        if images:
+            (tmp / "images").mkdir()
+            bar = tqdm(total=len(index), desc="export images", unit="frame", disable=None if progress else True)
+            for meta, rgb in frames.frames():
+                cv2.imwrite(str(tmp / "images" / names[meta["frame_id"]]), rgb[..., ::-1])
+                bar.update()
+            bar.close()
+    return {"frames": len(index), "boxes": int(len(labels)), "format": fmt}
+
+
+def _export_names(index: pd.DataFrame, frames_dir: Path) -> dict[str, str]:
+    """frame id -> image file name; the stem is how the refined export finds its frame again."""
+    names = {}
+    seen: dict[str, str] = {}
+    for meta in index.to_dict("records"):
+        key = frame_key(meta)
+        if key in seen:
+            raise InputError(frames_dir, f"frames {seen[key]} and {meta['frame_id']} would both be exported as "
+                                         f"{key!r}; give the image files distinct names")
+        seen[key] = meta["frame_id"]
+        names[meta["frame_id"]] = f"{key}.png"
+    return names
+
+
+def _box(row: dict) -> Box:
+    circle = {} if math.isnan(row["r"]) else {"cx": row["cx"], "cy": row["cy"], "r": row["r"]}
+    return Box(row["cls"], row["x1"], row["y1"], row["x2"], row["y2"], row["score"], **circle)
+
+
+# ----------------------------------------------------------------------------------------- import
+
+@dataclass
+class ImportResult:
+    labels: pd.DataFrame  # schema.LABELS: refined rows, plus pseudo rows of unreviewed frames if kept
+    frames: pd.DataFrame  # schema.LABELLED_FRAMES: the frames whose labels are final
+    audit: dict
+    per_frame: pd.DataFrame
+    skipped_shapes: list[str]
+
+
+def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, config: RefineConfig) -> ImportResult:
+    """The final label table from a refined export and the pseudo-labels it corrects."""
+    refined_path = Path(refined_path)
+    index = store.FramesStore(frames_dir).index
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SkippedShapes)
+        images = annotations.read(refined_path, dict(enumerate(config.yolo_names)))
+    skipped = [str(w.message) for w in caught if issubclass(w.category, SkippedShapes)]
+    if not images:
+        raise InputError(refined_path, "the refined set holds no images")
+    by_key = {frame_key(m): m for m in index.to_dict("records")}
+    class_map = {k.lower(): v for k, v in config.class_map.items()}
+    version = _content_hash(refined_path)
+    rows: list[dict] = []
+    reviewed: dict[str, str] = {}
+    for i, image in enumerate(images):
+        meta = by_key.get(image.stem)
+        where = f"image #{i} {image.name!r}"
+        if meta is None:
+            raise InputError(refined_path, f"{where} is not in the frames store {frames_dir} (frames are matched by "
+                                           "file name without extension)")
+        if meta["frame_id"] in reviewed:
+            raise InputError(refined_path, f"{where} and {reviewed[meta['frame_id']]!r} are the same frame "
+                                           f"{meta['frame_id']}: duplicate image names")
+        reviewed[meta["frame_id"]] = image.name
+        width, height = int(meta["width"]), int(meta["height"])
+        if image.width and image.height and (image.width, image.height) != (width, height):
+            raise InputError(refined_path, f"{where} is {image.width}x{image.height} in the export but "
+                                           f"{width}x{height} in the frames store (a resized export?)")
+        for j, box in enumerate(image.in_pixels(width, height)):
+            cls = class_map.get(box.label.lower())
+            if cls is None:
+                raise InputError(refined_path, f"{where}, box #{j}: unknown label {box.label!r}; map it in "
+                                               f"refine.class_map (known: {sorted(class_map)})")
+            if cls == IGNORE:
+                continue
+            rows.append(_refined_row(meta["frame_id"], cls, box, width, height, version, refined_path, f"{where}, box #{j}"))
+    labels = pd.DataFrame(rows, columns=schema.LABELS.names)
+    frames = pd.DataFrame({"frame_id": list(reviewed), "status": "reviewed"})
+    unreviewed = index.loc[~index["frame_id"].isin(reviewed), "frame_id"]
+    if config.keep_unreviewed:
+        labels = pd.concat([labels, pseudo[pseudo["frame_id"].isin(unreviewed)]], ignore_index=True)
+        frames = pd.concat([frames, pd.DataFrame({"frame_id": unreviewed, "status": "unreviewed"})],
+                           ignore_index=True)
+    labels = labels.sort_values(["frame_id", "cls", "x1", "y1"], kind="stable").reset_index(drop=True)
+    frames = frames.sort_values("frame_id", kind="stable").reset_index(drop=True)
+    per_frame, totals = audit(pseudo, labels[labels["origin"] == "refined"], index, set(reviewed), config)
+    totals.update({"refined_path": str(refined_path), "refined_version": version, "skipped_shapes": skipped,
+                   "frames_in_store": len(index), "frames_reviewed": len(reviewed),
+                   "frames_unreviewed": int(len(unreviewed)), "keep_unreviewed": config.keep_unreviewed})
+    return ImportResult(labels, frames, totals, per_frame, skipped)
+
+
+def _refined_row(frame_id: str, cls: str, box: Box, width: int, height: int, version: str, path: Path,
+                 where: str) -> dict:
+    tol_x, tol_y = BOUNDS_TOLERANCE * width, BOUNDS_TOLERANCE * height
+    if box.x2 - box.x1 <= 0 or box.y2 - box.y1 <= 0:
+        raise InputError(path, f"{where}: non-positive size ({box.x1}, {box.y1}, {box.x2}, {box.y2})")
+    if box.x1 < -tol_x or box.y1 < -tol_y or box.x2 > width + tol_x or box.y2 > height + tol_y:
+        raise InputError(path, f"{where}: ({box.x1:.1f}, {box.y1:.1f}, {box.x2:.1f}, {box.y2:.1f}) lies outside "
+                               f"the {width}x{height} image")
+    x1, y1 = max(0.0, box.x1), max(0.0, box.y1)
+    x2, y2 = min(float(width), box.x2), min(float(height), box.y2)
+    if cls == "ball":
+        cx, cy, r = box.circle or ball_circle(x1, y1, x2, y2, width, height)
+    else:
+        cx = cy = r = math.nan
+    return {"frame_id": frame_id, "cls": cls, "x1": x1, "y1": y1, "x2": x2, "y2": y2, "cx": cx, "cy": cy, "r": r,
+            "score": 1.0, "backend": "refined", "backend_version": version, "origin": "refined"}
+
+
+def _content_hash(path: Path) -> str:
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f.relative_to(path.parent).as_posix().encode() + f.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+# ------------------------------------------------------------------------------------------ audit
+
+AUDIT_COUNTS = ("kept", "moved", "deleted", "added")
+
+
+def audit(pseudo: pd.DataFrame, refined: pd.DataFrame, index: pd.DataFrame, reviewed: set[str],
+          config: RefineConfig, iou: float = 0.5) -> tuple[pd.DataFrame, dict]:
+    """Per reviewed frame and class: pseudo boxes kept (paired, IoU >= moved_iou), moved (paired
+    below it), deleted (unpaired pseudo) and added (unpaired refined); pairs are formed greedily
+    by IoU, never below ``pair_iou``. Totals add the pseudo-labels' precision / recall at ``iou``."""
+    conditions = dict(zip(index["frame_id"], index["condition"].fillna("unknown")))
+    groups = {name: {k: g for k, g in table.groupby(["frame_id", "cls"])} for name, table in
+              (("pseudo", pseudo), ("refined", refined))}
+    empty = np.zeros((0, 4))
+    records = []
+    match_totals = {c: [0, 0, 0] for c in CLASSES}
+    for frame_id in sorted(reviewed):
+        record = {"frame_id": frame_id, "condition": conditions.get(frame_id, "unknown")}
+        for cls in CLASSES:
+            p = groups["pseudo"].get((frame_id, cls))
+            r = groups["refined"].get((frame_id, cls))
+            pb = empty if p is None else p[["x1", "y1", "x2", "y2"]].to_numpy(np.float64)
+            rb = empty if r is None else r[["x1", "y1", "x2", "y2"]].to_numpy(np.float64)
+            counts = _pair(pb, rb, config.pair_iou, config.moved_iou)
+            record.update({f"{cls}_{k}": v for k, v in zip(AUDIT_COUNTS, counts)})
+            scores = np.zeros(0) if p is None else p["score"].to_numpy()
+            for i, v in enumerate(metrics.match_counts(pb, scores, rb, iou)):
+                match_totals[cls][i] += v
+        records.append(record)
+    columns = ["frame_id", "condition", *(f"{c}_{k}" for c in CLASSES for k in AUDIT_COUNTS)]
+    per_frame = pd.DataFrame(records, columns=columns)
+    totals: dict = {"iou": iou, "moved_iou": config.moved_iou, "pair_iou": config.pair_iou, "classes": {}}
+    for cls in CLASSES:
+        tp, fp, fn = match_totals[cls]
+        entry = {k: int(per_frame[f"{cls}_{k}"].sum()) for k in AUDIT_COUNTS}
+        entry.update({"pseudo_boxes": entry["kept"] + entry["moved"] + entry["deleted"],
+                      "refined_boxes": entry["kept"] + entry["moved"] + entry["added"],
+                      "precision": tp / (tp + fp) if tp + fp else 0.0, "recall": tp / (tp + fn) if tp + fn else 0.0,
+                      "frames_changed": int((per_frame[[f"{cls}_{k}" for k in AUDIT_COUNTS[1:]]].sum(axis=1) > 0).sum())})
+        totals["classes"][cls] = entry
+    return per_frame, totals
+
+
+def _pair(pseudo: np.ndarray, refined: np.ndarray, pair_iou: float, moved_iou: float) -> tuple[int, int, int, int]:
+    """Greedy IoU pairing -> kept, moved, deleted, added."""
+    if len(pseudo) == 0 or len(refined) == 0:
+        return 0, 0, len(pseudo), len(refined)
+    ious = metrics.box_iou(pseudo, refined)
+    kept = moved = 0
+    used_p, used_r = set(), set()
+    for flat in np.argsort(-ious, axis=None, kind="stable"):
+        i, j = divmod(int(flat), ious.shape[1])
+        if ious[i, j] < pair_iou:
+            break
+        if i in used_p or j in used_r:
+            continue
+        used_p.add(i)
+        used_r.add(j)
+        if ious[i, j] >= moved_iou:
+            kept += 1
+        else:
+            moved += 1
+    return kept, moved, len(pseudo) - len(used_p), len(refined) - len(used_r)
+
+
+def write_report(result: ImportResult, directory: Path) -> None:
+    """``audit.json`` (DVC metrics), ``audit.md`` and ``per_frame.csv`` in ``directory``."""
+    a = result.audit
+    store.write_json(directory / "audit.json", a)
+    with store.atomic_file(directory / "per_frame.csv", "w") as f:
+        result.per_frame.to_csv(f, index=False)
+    lines = ["# Manual refinement audit", "",
+             f"Refined set `{a['refined_path']}` (content hash {a['refined_version']}): {a['frames_reviewed']} of "
+             f"{a['frames_in_store']} frames reviewed; {a['frames_unreviewed']} unreviewed frames "
+             + ("keep their pseudo-labels." if a["keep_unreviewed"] else "are left out of the final labels."), "",
+             f"A pseudo box paired with a refined one (IoU >= {a['pair_iou']}) is *kept* at IoU >= {a['moved_iou']}, "
+             f"else *moved*; unpaired pseudo boxes were *deleted*, unpaired refined boxes *added*. Precision and "
+             f"recall of the pseudo-labels against the refined ones at IoU {a['iou']}.", "",
+             "| class | pseudo | refined | kept | moved | deleted | added | frames changed | precision | recall |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for cls, e in a["classes"].items():
+        lines.append(f"| {cls} | {e['pseudo_boxes']} | {e['refined_boxes']} | {e['kept']} | {e['moved']} | "
+                     f"{e['deleted']} | {e['added']} | {e['frames_changed']} | {e['precision']:.3f} | {e['recall']:.3f} |")
+    if result.skipped_shapes:
+        lines += ["", "Shapes the importer does not read (left out):", ""] + [f"- {s}" for s in result.skipped_shapes]
+    lines += ["", "Per frame: `per_frame.csv`.", ""]
+    with store.atomic_file(directory / "audit.md", "w") as f:
+        f.write("\n".join(lines))
