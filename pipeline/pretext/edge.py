@@ -1,0 +1,57 @@
+"""Edge pretext task: predict the Sobel gradient magnitude of the grayscale patch (MSE).
+
+The target is ``cv2.Sobel`` (ksize 3, OpenCV's default reflect-101 border) of the luma in 0..1,
+magnitude sqrt(gx^2 + gy^2) divided by its largest possible value, sqrt(20) (gx = 4 and gy = 2
+at once, e.g. a bright right column plus bright bottom-middle pixel), so every target lies in
+0..1 and targets of dark and bright patches are on one scale.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pipeline.models.detector import FeatureExtractor
+from pipeline.models.task import Labels, Task
+from pipeline.pretext.common import GrayEncoderDecoder, grayscale
+
+SOBEL_MAX = math.sqrt(20.0)  # max |(gx, gy)| of the 3x3 Sobel on values in 0..1
+
+
+def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
+    """Normalised Sobel magnitude of a stack of grayscale patches [N, H, W] in 0..1 -> float32 0..1.
+
+    One cv2.Sobel call per direction for the whole stack: each patch is padded by one pixel
+    (reflect-101, as cv2 does at a border) and the padded patches stacked into one tall image,
+    so no kernel sees a neighbour patch and the result equals per-patch cv2.Sobel.
+    """
+    n, h, w = gray.shape
+    tall = np.pad(gray.astype(np.float32), ((0, 0), (1, 1), (1, 1)), mode="reflect").reshape(n * (h + 2), w + 2)
+    gx = cv2.Sobel(tall, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(tall, cv2.CV_32F, 0, 1, ksize=3)
+    magnitude = cv2.magnitude(gx, gy).reshape(n, h + 2, w + 2)[:, 1:-1, 1:-1]
+    return np.ascontiguousarray(magnitude) / np.float32(SOBEL_MAX)
+
+
+def edge_targets(images: torch.Tensor) -> torch.Tensor:
+    """Raw RGB patches [N, 3, S, S] (0..255) -> edge targets [N, 1, S, S] on the same device."""
+    gray = grayscale(images)[:, 0].cpu().numpy() / np.float32(255)
+    return torch.from_numpy(sobel_magnitude(gray)).unsqueeze(1).to(images.device)
+
+
+class EdgeTask(Task):
+    name = "edge"
+
+    def build(self, extractor: FeatureExtractor) -> GrayEncoderDecoder:
+        return GrayEncoderDecoder(extractor, out_channels=1)
+
+    def targets(self, images: torch.Tensor, labels: Labels | None = None) -> dict[str, torch.Tensor]:
+        return {"edges": edge_targets(images)}
+
+    def loss(self, outputs: torch.Tensor, targets: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = F.mse_loss(outputs, targets["edges"])
+        return loss, {"loss": loss.item()}
