@@ -65,3 +65,57 @@ stages:
       - patches
     outs:
       - data/patches/pseudo
+
+  demo-refined:
+    desc: The demo's "manual refinement" - the simulator's truth exported as CVAT, as an annotator returns it
+    cmd: python -m pipeline export-labels --frames data/frames --labels data/sim/truth.parquet --from-truth --format cvat --no-images --out data/sim/refined
+    deps:
+      - data/frames
+      - data/sim/truth.parquet
+      - pipeline/refine.py
+      - pipeline/annotations
+    outs:
+      - data/sim/refined
+
+  refine:
+    desc: Import the refined labels (CVAT / COCO / YOLO / Label Studio, from refine.refined) and audit the changes
+    cmd: python -m pipeline import-labels --frames data/frames --pseudo data/labels/pseudo.parquet --out data/labels/refined --report reports/refine
+    deps:
+      - data/frames
+      - data/labels/pseudo.parquet
+      - ${refine.refined}
+      - pipeline/refine.py
+      - pipeline/annotations
+      - pipeline/labelers/base.py
+      - pipeline/labelers/from_files.py
+      - pipeline/metrics.py
+      - pipeline/store.py
+      - pipeline/schema.py
+    params:
+      - refine
+    outs:
+      - data/labels/refined
+      - reports/refine/audit.md
+      - reports/refine/per_frame.csv
+    metrics:
+      - reports/refine/audit.json:
+          cache: false
+
+  split:
+    desc: Patches from the final labels, split into train / val / test by whole logs, per condition
+    cmd: python -m pipeline split --frames data/frames --labels data/labels/refined --out data/splits --report reports/split
+    deps:
+      - data/frames
+      - data/labels/refined
+      - pipeline/split.py
+      - pipeline/patches.py
+      - pipeline/store.py
+      - pipeline/schema.py
+    params:
+      - patches
+      - split
+    outs:
+      - data/splits
+    metrics:
+      - reports/split/summary.json:
+          cache: false

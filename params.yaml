@@ -3,8 +3,8 @@
 
 simulate:            # the built-in demo data (a fresh clone has no robot logs)
   seed: 2025
-  logs: 12           # log i: environment i mod 4, format (i div 4) mod 2
-  frames_per_log: 600  # 30 Hz time steps; each gives one upper (640x480) and one lower (320x240) image
+  logs: 24           # log i: environment i mod 4, format (i div 4) mod 2 (six logs per condition)
+  frames_per_log: 300  # 30 Hz time steps (10 s); each gives one upper (640x480) and one lower (320x240) image
   environments: [indoor, outdoor_sun, dusk, white_balance]
   formats: [bhuman, mcap]
   mcap_schema: foxglove_compressed   # or foxglove_raw, ros2_image, ros2_compressed
@@ -41,4 +41,26 @@ patches:
   hard_fraction: 0.5     # negatives at ball-like blobs: line crossings, spots, feet, posts
   max_overlap: 0.05
   min_ball_radius: 2.0
+  seed: 0
+
+refine:                  # manual refinement: the corrected export comes back here
+  refined: data/sim/refined   # your annotation tool's export (CVAT XML, COCO JSON, YOLO folder, Label Studio JSON)
+  keep_unreviewed: false # frames absent from the refined set keep their pseudo-labels (else they are left out)
+  class_map:             # export label (any case) -> ball / robot / ignore
+    ball: ball
+    sports ball: ball
+    soccer ball: ball
+    robot: robot
+    nao: robot
+    goalpost: ignore
+    goal post: ignore
+    goalspot: ignore
+    penalty spot: ignore
+  yolo_names: [ball, robot, goalpost, goalspot]   # YOLO class ids when the export has no names file
+  moved_iou: 0.9         # audit: a corrected box below this IoU with its pseudo box counts as moved
+  pair_iou: 0.1          # audit: below this IoU two boxes are different objects (deleted + added)
+
+split:
+  fractions: {train: 0.7, val: 0.15, test: 0.15}
+  group_by: source       # source (log / video / folder), sequence (image-name prefix), frame (independent stills)
   seed: 0

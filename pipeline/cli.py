@@ -29,7 +29,8 @@ def _extract(args: argparse.Namespace) -> None:
     result = extract(inputs, Path(args.out), config, Path(args.png) if args.png else None, progress=not args.quiet)
     for r in result.reports:
         if r.truncated or r.corrupt or r.problems:
-            print(f"  {r.source}: {r.corrupt} corrupt, truncated={r.truncated}; " + "; ".join(r.problems[:3]), file=sys.stderr)
+            print(f"  {r.source}: {r.corrupt} corrupt, truncated={r.truncated}; " + "; ".join(r.problems[:3]),
+                  file=sys.stderr)
     print(result.summary())
 
 
@@ -51,6 +52,56 @@ def _patches(args: argparse.Namespace) -> None:
 
     config = stage_config(PatchesConfig, args.params, "patches", {"seed": args.seed})
     print(cut_patches(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet).summary())
+
+
+def _export_labels(args: argparse.Namespace) -> None:
+    from pipeline import schema, store
+    from pipeline.refine import export_labels, truth_as_labels
+
+    if args.from_truth:
+        frame_ids = set(store.FramesStore(args.frames).index["frame_id"])
+        labels = truth_as_labels(store.read_table(args.labels, schema.TRUTH), frame_ids)
+    else:
+        labels = store.read_table(args.labels, schema.LABELS)
+    done = export_labels(Path(args.frames), labels, args.format, Path(args.out), images=not args.no_images,
+                         progress=not args.quiet)
+    print(f"export-labels: {done['frames']} frames, {done['boxes']} boxes as {done['format']} in {args.out}")
+
+
+def _import_labels(args: argparse.Namespace) -> None:
+    from pipeline import schema, store
+    from pipeline.refine import RefineConfig, import_labels, write_report
+
+    config = stage_config(RefineConfig, args.params, "refine", {"refined": args.refined})
+    pseudo = store.read_table(args.pseudo, schema.LABELS)
+    result = import_labels(Path(args.frames), pseudo, Path(config.refined), config)
+    out = Path(args.out)
+    with store.atomic_dir(out) as tmp:
+        store.write_table(tmp / "labels.parquet", result.labels, schema.LABELS)
+        store.write_table(tmp / "frames.parquet", result.frames, schema.LABELLED_FRAMES)
+    if args.report:
+        write_report(result, Path(args.report))
+    for line in result.skipped_shapes:
+        print(f"  {line}", file=sys.stderr)
+    ball = result.audit["classes"]["ball"]
+    print(f"import-labels: {result.audit['frames_reviewed']} frames reviewed, {len(result.labels)} boxes; ball "
+          f"pseudo-labels kept {ball['kept']}, moved {ball['moved']}, deleted {ball['deleted']}, added "
+          f"{ball['added']} (precision {ball['precision']:.3f}, recall {ball['recall']:.3f})")
+
+
+def _split(args: argparse.Namespace) -> None:
+    from pipeline.patches import PatchesConfig
+    from pipeline.split import SplitConfig, split
+
+    patches_config = stage_config(PatchesConfig, args.params, "patches")
+    config = stage_config(SplitConfig, args.params, "split", {"seed": args.seed})
+    result = split(Path(args.frames), Path(args.labels), Path(args.out), patches_config, config,
+                   progress=not args.quiet)
+    if args.report:
+        from pipeline import store
+
+        store.write_json(Path(args.report) / "summary.json", result.summary)
+    print(result.text())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,6 +150,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="patches folder (replaced atomically)")
     p.add_argument("--seed", type=int, help="override patches.seed")
     p.set_defaults(run=_patches)
+
+    p = sub.add_parser("export-labels", help="frames + labels -> CVAT / COCO / YOLO / Label Studio for refinement",
+                       description="Write every frame as an image file and its labels in an annotation tool's "
+                                   "format (scores as attributes, the ball also as an ellipse where the format "
+                                   "has one), for people to correct.")
+    p.add_argument("--frames", required=True, help="frames store folder")
+    p.add_argument("--labels", required=True, help="labels Parquet file (or the simulator's truth with --from-truth)")
+    p.add_argument("--format", required=True, choices=["cvat", "coco", "yolo", "labelstudio"])
+    p.add_argument("--out", required=True, help="export folder (replaced atomically)")
+    p.add_argument("--from-truth", action="store_true", help="--labels is the simulator's truth table")
+    p.add_argument("--no-images", action="store_true", help="annotations only, no image files")
+    p.set_defaults(run=_export_labels)
+
+    p = sub.add_parser("import-labels", help="refined annotations (any of the four formats) -> final labels + audit",
+                       description="Read a refined export (format told from its content), match its images to "
+                                   "frames by file name, replace the pseudo-labels of reviewed frames and audit "
+                                   "what people changed.")
+    p.add_argument("--frames", required=True, help="frames store folder")
+    p.add_argument("--pseudo", required=True, help="the pseudo-labels Parquet file the export was made from")
+    p.add_argument("--refined", help="override refine.refined: the refined export (file or folder)")
+    p.add_argument("--out", required=True, help="folder for labels.parquet + frames.parquet (replaced atomically)")
+    p.add_argument("--report", metavar="DIR", help="write audit.json, audit.md and per_frame.csv here")
+    p.set_defaults(run=_import_labels)
+
+    p = sub.add_parser("split", help="patches from the final labels -> grouped, stratified train / val / test",
+                       description="Cut patches from the frames the final labels cover and deal whole groups "
+                                   "(logs, image sequences) out to train / val / test per condition; writes the "
+                                   "patches, a manifest (patch id -> split) and a summary.")
+    p.add_argument("--frames", required=True, help="frames store folder")
+    p.add_argument("--labels", required=True, help="folder written by import-labels")
+    p.add_argument("--out", required=True, help="splits folder (replaced atomically)")
+    p.add_argument("--seed", type=int, help="override split.seed")
+    p.add_argument("--report", metavar="DIR", help="also write summary.json here (for dvc metrics)")
+    p.set_defaults(run=_split)
     return parser
 
 

@@ -9,6 +9,7 @@ confuses with a ball. No negative covers a labelled ball beyond ``max_overlap``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,14 +84,19 @@ def _crop(rgb: np.ndarray, x0: float, y0: float, side: float, size: int) -> np.n
     """The square window (x0, y0, side) of the frame resampled to size x size (borders replicated)."""
     scale = size / side
     if scale < 1:  # INTER_AREA is not supported by warpAffine: resize the bounding crop instead
+        height, width = rgb.shape[:2]
         ix0, iy0 = int(math.floor(x0)), int(math.floor(y0))
         ix1, iy1 = int(math.ceil(x0 + side)), int(math.ceil(y0 + side))
-        pad = max(0, -ix0, -iy0, ix1 - rgb.shape[1], iy1 - rgb.shape[0])
-        src = cv2.copyMakeBorder(rgb, pad, pad, pad, pad, cv2.BORDER_REPLICATE) if pad else rgb
-        piece = src[iy0 + pad: iy1 + pad, ix0 + pad: ix1 + pad]
+        piece = rgb[max(iy0, 0): min(iy1, height), max(ix0, 0): min(ix1, width)]
+        if ix0 < 0 or iy0 < 0 or ix1 > width or iy1 > height:  # replicate the frame's edge into the rest
+            piece = cv2.copyMakeBorder(piece, max(0, -iy0), max(0, iy1 - height), max(0, -ix0),
+                                       max(0, ix1 - width), cv2.BORDER_REPLICATE)
         return cv2.resize(piece, (size, size), interpolation=cv2.INTER_AREA)
     m = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float64)
     return cv2.warpAffine(rgb, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+CENTRE_MARGIN = 0.05  # a positive's ball centre lies at least this far (share of the side) inside its patch
 
 
 def _window_inside(cx: float, cy: float, side: float, width: int, height: int) -> tuple[float, float]:
@@ -100,36 +106,66 @@ def _window_inside(cx: float, cy: float, side: float, width: int, height: int) -
     return x0, y0
 
 
-def _overlap(x0: float, y0: float, side: float, balls: np.ndarray) -> float:
-    """Largest share of a ball box (x1, y1, x2, y2 rows) covered by the window."""
-    if len(balls) == 0:
-        return 0.0
-    ix = np.clip(np.minimum(x0 + side, balls[:, 2]) - np.maximum(x0, balls[:, 0]), 0, None)
-    iy = np.clip(np.minimum(y0 + side, balls[:, 3]) - np.maximum(y0, balls[:, 1]), 0, None)
-    area = (balls[:, 2] - balls[:, 0]) * (balls[:, 3] - balls[:, 1])
-    return float((ix * iy / area).max())
+def _overlap(x0: float, y0: float, side: float, boxes: list[tuple[float, float, float, float, float]]) -> float:
+    """Largest share of a ball box (x1, y1, x2, y2, area) covered by the window. Plain floats:
+    a frame holds a handful of balls, and numpy's per-call cost would dominate."""
+    x1w, y1w = x0 + side, y0 + side
+    worst = 0.0
+    for x1, y1, x2, y2, area in boxes:
+        ix = min(x1w, x2) - max(x0, x1)
+        iy = min(y1w, y2) - max(y0, y1)
+        if ix > 0 and iy > 0:
+            worst = max(worst, ix * iy / area)
+    return worst
+
+
+# The LoG scales: (pyramid level, sigma in that level's pixels, non-maximum window). Sigma 1 and 2
+# at the first level and sigma 2 at the next (= sigma 4 at the first, at a quarter of the cost).
+_SCALES = ((0, 1.0, np.ones((5, 5), np.uint8)), (0, 2.0, np.ones((5, 5), np.uint8)),
+           (1, 2.0, np.ones((3, 3), np.uint8)))
+
+
+def _halve(img: np.ndarray) -> np.ndarray:
+    """Means of 2x2 blocks (cv2 INTER_AREA at exactly half size: OpenCV's fast path)."""
+    return cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
 
 
 def hard_candidates(rgb: np.ndarray, limit: int = 40) -> np.ndarray:
-    """Centres and radii (N, 3) of ball-like blobs: scale-normalised Laplacian extrema of the
-    grey image at three scales (line crossings, spots, feet, posts all respond). Works on a
-    quarter-size image: the blobs of interest are 5-60 px, and this runs once per frame."""
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    """Centres and radii (N, 3) of ball-like blobs: scale-normalised Laplacian-of-Gaussian extrema
+    of the grey image at three scales (line crossings, spots, feet, posts all respond), strongest
+    first. The blobs of interest are 5-60 px and this runs once per frame, so it works on an
+    area-averaged grey image of 1/4 size (1/2 for frames under 240 px), by 2x2 halvings: sigma 1
+    and 2 there, and sigma 4 as sigma 2 of a further halving (radius = sigma * sqrt(2) at the
+    first level). At each scale a blob is a local maximum (5x5 at the first level, 3x3 at the
+    second: 20-24 px of a 640x480 frame) of |LoG| above that scale's 99th percentile."""
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
     factor = 4 if min(grey.shape) >= 240 else 2
-    small = cv2.resize(grey, (grey.shape[1] // factor, grey.shape[0] // factor),
-                       interpolation=cv2.INTER_AREA).astype(np.float32)
-    found = []
-    kernel = np.ones((5, 5), np.uint8)
-    for sigma in (1.0, 2.0, 4.0):
-        blur = cv2.GaussianBlur(small, (0, 0), sigma)
-        log = np.abs(cv2.Laplacian(blur, cv2.CV_32F)) * (sigma * sigma)
+    base = _halve(grey)
+    if factor == 4:
+        base = _halve(base)
+    levels = [base.astype(np.float32)]
+    levels.append(_halve(levels[0]))
+    found, values, widths, scales = [], [], [], []
+    for depth, sigma, kernel in _SCALES:
+        level = levels[depth]
+        if min(level.shape) < 3:
+            continue
+        log = np.abs(cv2.Laplacian(cv2.GaussianBlur(level, (0, 0), sigma), cv2.CV_32F))
+        log *= sigma * sigma
         flat = log.ravel()
-        floor = np.partition(flat, int(0.99 * (flat.size - 1)))[int(0.99 * (flat.size - 1))]
-        ys, xs = np.nonzero((log == cv2.dilate(log, kernel)) & (log > floor))
-        radius = factor * sigma * math.sqrt(2)
-        found.extend((float(log[y, x]), factor * (x + 0.5), factor * (y + 0.5), radius) for x, y in zip(xs, ys))
-    found.sort(reverse=True)
-    return np.array([f[1:] for f in found[:limit]], np.float64).reshape(-1, 3)
+        k = int(0.99 * (flat.size - 1))
+        peaks = np.flatnonzero((log == cv2.dilate(log, kernel)) & (log > np.partition(flat, k)[k]))
+        found.append(peaks)
+        values.append(flat[peaks])
+        widths.append(level.shape[1])
+        scales.append((factor << depth, sigma))
+    # Strongest first (ties: the scale listed first, then raster order); positions only for those kept.
+    order = np.argsort(-np.concatenate(values), kind="stable")[:limit]
+    which = np.searchsorted(np.cumsum([len(f) for f in found]), order, side="right")
+    row, col = np.divmod(np.concatenate(found)[order], np.array(widths)[which])
+    step = np.array([f for f, _ in scales], np.float64)[which]
+    radius = np.array([f * sigma * math.sqrt(2) for f, sigma in scales])[which]
+    return np.stack([step * (col + 0.5), step * (row + 0.5), radius], axis=1)
 
 
 BALL_COLUMNS = ["x1", "y1", "x2", "y2", "cx", "cy", "r"]
@@ -137,10 +173,16 @@ BALL_COLUMNS = ["x1", "y1", "x2", "y2", "cx", "cy", "r"]
 
 def frame_balls(labels: pd.DataFrame) -> dict[str, tuple[np.ndarray, list[str]]]:
     """Per frame id: its ball rows as an (N, 7) array (x1 y1 x2 y2 cx cy r) and their origins.
-    Done once per table, so the per-frame work touches no DataFrame."""
-    balls = labels[labels["cls"] == "ball"]
-    return {frame_id: (group[BALL_COLUMNS].to_numpy(np.float64), group["origin"].tolist())
-            for frame_id, group in balls.groupby("frame_id", sort=False)}
+    Done once per table, so the per-frame work touches no DataFrame (nor does this: one stable
+    sort by frame and slices of one array, not a pandas group per frame)."""
+    balls = labels.loc[(labels["cls"] == "ball").to_numpy(bool), ["frame_id", "origin", *BALL_COLUMNS]]
+    codes, ids = pd.factorize(balls["frame_id"], sort=False)  # frames in order of first appearance
+    order = np.argsort(codes, kind="stable")  # a frame's rows keep their order in the table
+    values = balls[BALL_COLUMNS].to_numpy(np.float64)[order]
+    origins = balls["origin"].to_numpy(object)[order].tolist()
+    ends = np.cumsum(np.bincount(codes, minlength=len(ids))).tolist()
+    return {str(frame_id): (values[start:end], origins[start:end])
+            for frame_id, start, end in zip(ids, [0, *ends[:-1]], ends)}
 
 
 def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str], config: PatchesConfig,
@@ -149,11 +191,15 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
     with the labels' ``origins``), then negatives, which carry ``origin``."""
     height, width = rgb.shape[:2]
     balls = np.asarray(balls, np.float64).reshape(-1, 7)
-    ball_boxes = balls[:, :4]
+    ball_boxes = [(x1, y1, x2, y2, (x2 - x1) * (y2 - y1)) for x1, y1, x2, y2 in balls[:, :4].tolist()]
     rows: list[dict] = []
     condition = meta.get("condition")
     base = {"frame_id": meta["frame_id"], "source": meta["source"], "camera": meta["camera"],
             "condition": None if condition is None or pd.isna(condition) else condition, "size": config.size}
+    n_hard = int(round(config.negatives_per_frame * config.hard_fraction))
+    # Before the crops (it uses no random numbers): it reads the whole frame, which then sits in
+    # the cache for the crops instead of coming from memory twice.
+    candidates = hard_candidates(rgb) if n_hard else np.zeros((0, 3))
     radii = []
     for i, (x1, y1, x2, y2, cx, cy, r) in enumerate(balls):
         if math.isnan(r):  # no circle in the labels: the one inscribed in the box
@@ -164,14 +210,17 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
         side = 2 * r / share
         dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
         x0, y0 = _window_inside(cx + dx, cy + dy, side, width, height)
+        # A ball cut by the border may have its centre outside the frame: the window then
+        # reaches past the border (edge pixels replicated) so the centre stays inside the patch.
+        margin = CENTRE_MARGIN * side
+        x0 = min(max(x0, cx + margin - side), cx - margin)
+        y0 = min(max(y0, cy + margin - side), cy - margin)
         radii.append(r)
         rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i}", "label": 1, "kind": "positive",
                      "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,
                      "cut_by_border": bool(cx - r < 0 or cy - r < 0 or cx + r > width or cy + r > height),
                      "window_x": x0, "window_y": y0, "window_size": side, "origin": origins[i],
                      "pixels": _crop(rgb, x0, y0, side, config.size).tobytes()})
-    n_hard = int(round(config.negatives_per_frame * config.hard_fraction))
-    candidates = hard_candidates(rgb) if n_hard else np.zeros((0, 3))
     rng.shuffle(candidates)
     made = {"hard": 0, "random": 0}
     want = {"hard": n_hard, "random": config.negatives_per_frame - n_hard}
@@ -185,7 +234,7 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
                 cx, cy, r = candidates[tries - 1]
                 r = max(r, 3.0)
             else:
-                r = float(rng.choice(radii)) if radii else float(rng.uniform(4, 30))
+                r = float(radii[rng.integers(len(radii))]) if radii else float(rng.uniform(4, 30))  # = rng.choice
                 cx, cy = rng.uniform(0, width), rng.uniform(0, height)
             share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
             side = min(2 * r / share, float(min(width, height)))
@@ -214,8 +263,13 @@ class PatchesResult:
 
 
 def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesConfig,
-                progress: bool = True) -> PatchesResult:
-    """Patches of every frame into ``out/patches.parquet`` (+ ``contact_sheet.png``), atomically."""
+                progress: bool = True, frame_origins: dict[str, str] | None = None,
+                atomic: bool = True) -> PatchesResult:
+    """Patches into ``out/patches.parquet`` (+ ``contact_sheet.png``), atomically unless the
+    caller already writes into a temporary folder (``atomic=False``).
+
+    ``frame_origins``: cut only these frames (frame id -> origin of their labels, which their
+    negatives carry), e.g. the frames people reviewed; None: every frame, origin from the table."""
     frames = store.FramesStore(frames_dir)
     if len(frames) == 0:
         raise InputError(frames_dir, "the frames store holds no frames")
@@ -223,14 +277,16 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
     check_labels(labels, frames.index, Path(labels_path))
     by_frame = frame_balls(labels)
     no_balls = (np.zeros((0, 7)), [])
-    origin = labels["origin"].iloc[0] if len(labels) else "pseudo"
+    default_origin = labels["origin"].iloc[0] if len(labels) else "pseudo"
+    ids = None if frame_origins is None else [f for f in frames.index["frame_id"] if f in frame_origins]
     counts: dict[str, int] = {}
-    with store.atomic_dir(out) as tmp:
+    with store.atomic_dir(out) if atomic else contextlib.nullcontext(Path(out)) as tmp:
         writer = pq.ParquetWriter(tmp / "patches.parquet", schema.PATCHES, compression="zstd")
         sample: list[dict] = []
         try:
-            for meta, rgb in tqdm(frames.frames(), total=len(frames), desc="patches", unit="frame",
-                                  disable=None if progress else True):
+            for meta, rgb in tqdm(frames.frames(ids), total=len(frames) if ids is None else len(ids),
+                                  desc="patches", unit="frame", disable=None if progress else True):
+                origin = default_origin if frame_origins is None else frame_origins[meta["frame_id"]]
                 # One generator per frame, seeded by (seed, frame id): a frame's patches do not
                 # depend on which other frames are in the store.
                 seed = np.random.SeedSequence([config.seed, *meta["frame_id"].encode()])
@@ -244,7 +300,7 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
         finally:
             writer.close()
         contact_sheet(sample, tmp / "contact_sheet.png", config.seed)
-    return PatchesResult(counts, len(frames))
+    return PatchesResult(counts, len(frames) if ids is None else len(ids))
 
 
 def read_patches(directory: Path) -> pd.DataFrame:
@@ -261,7 +317,8 @@ def contact_sheet(rows: list[dict], path: Path, seed: int, per_kind: int = 24, z
     lines = []
     for kind in ("positive", "hard", "random"):
         mine = [r for r in rows if r["kind"] == kind]
-        picked = [mine[i] for i in sorted(rng.choice(len(mine), min(per_kind, len(mine)), replace=False))] if mine else []
+        picked = ([mine[i] for i in sorted(rng.choice(len(mine), min(per_kind, len(mine)), replace=False))]
+                  if mine else [])
         tiles = []
         for r in picked:
             tile = cv2.resize(patch_pixels(r), None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST)
@@ -275,7 +332,8 @@ def contact_sheet(rows: list[dict], path: Path, seed: int, per_kind: int = 24, z
             for i, t in enumerate(tiles):
                 row[:, i * (side + 2): i * (side + 2) + side] = t
             lines.append(row)
-    sheet = np.concatenate([np.pad(l, ((2, 2), (0, 0), (0, 0))) for l in lines]) if lines else np.zeros((8, 8, 3), np.uint8)
+    sheet = (np.concatenate([np.pad(l, ((2, 2), (0, 0), (0, 0))) for l in lines]) if lines
+             else np.zeros((8, 8, 3), np.uint8))
     ok, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     with store.atomic_file(path) as f:
         f.write(buf.tobytes())

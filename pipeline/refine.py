@@ -167,7 +167,8 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
                                                f"refine.class_map (known: {sorted(class_map)})")
             if cls == IGNORE:
                 continue
-            rows.append(_refined_row(meta["frame_id"], cls, box, width, height, version, refined_path, f"{where}, box #{j}"))
+            rows.append(_refined_row(meta["frame_id"], cls, box, width, height, version, refined_path,
+                                     f"{where}, box #{j}"))
     labels = pd.DataFrame(rows, columns=schema.LABELS.names)
     frames = pd.DataFrame({"frame_id": list(reviewed), "status": "reviewed"})
     unreviewed = index.loc[~index["frame_id"].isin(reviewed), "frame_id"]
@@ -245,10 +246,11 @@ def audit(pseudo: pd.DataFrame, refined: pd.DataFrame, index: pd.DataFrame, revi
     for cls in CLASSES:
         tp, fp, fn = match_totals[cls]
         entry = {k: int(per_frame[f"{cls}_{k}"].sum()) for k in AUDIT_COUNTS}
+        changed = per_frame[[f"{cls}_{k}" for k in AUDIT_COUNTS[1:]]].sum(axis=1) > 0
         entry.update({"pseudo_boxes": entry["kept"] + entry["moved"] + entry["deleted"],
                       "refined_boxes": entry["kept"] + entry["moved"] + entry["added"],
                       "precision": tp / (tp + fp) if tp + fp else 0.0, "recall": tp / (tp + fn) if tp + fn else 0.0,
-                      "frames_changed": int((per_frame[[f"{cls}_{k}" for k in AUDIT_COUNTS[1:]]].sum(axis=1) > 0).sum())})
+                      "frames_changed": int(changed.sum())})
         totals["classes"][cls] = entry
     return per_frame, totals
 
@@ -292,7 +294,8 @@ def write_report(result: ImportResult, directory: Path) -> None:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for cls, e in a["classes"].items():
         lines.append(f"| {cls} | {e['pseudo_boxes']} | {e['refined_boxes']} | {e['kept']} | {e['moved']} | "
-                     f"{e['deleted']} | {e['added']} | {e['frames_changed']} | {e['precision']:.3f} | {e['recall']:.3f} |")
+                     f"{e['deleted']} | {e['added']} | {e['frames_changed']} | {e['precision']:.3f} | "
+                     f"{e['recall']:.3f} |")
     if result.skipped_shapes:
         lines += ["", "Shapes the importer does not read (left out):", ""] + [f"- {s}" for s in result.skipped_shapes]
     lines += ["", "Per frame: `per_frame.csv`.", ""]

@@ -12,7 +12,16 @@ import pytest
 from pipeline import imaging, schema
 from pipeline.errors import InputError
 from pipeline.extract import ExtractConfig, extract
-from pipeline.patches import PatchesConfig, check_labels, cut_frame, cut_patches, frame_balls, patch_pixels, read_patches
+from pipeline.patches import (
+    PatchesConfig,
+    check_labels,
+    cut_frame,
+    cut_patches,
+    frame_balls,
+    hard_candidates,
+    patch_pixels,
+    read_patches,
+)
 from pipeline.store import FramesStore, write_table
 
 META = {"frame_id": "f_upper_000001", "source": "f", "camera": "upper", "condition": "indoor"}
@@ -73,6 +82,18 @@ def test_ball_cut_by_the_border_is_flagged_and_the_window_stays_inside():
     assert 0 < row["x"] < 0.5
 
 
+def test_ball_centre_outside_the_frame_stays_inside_its_patch():
+    rgb = ball_frame(-6.0, 100.0, 15.0)  # a third of the ball visible at the left border
+    for seed in range(20):
+        [row] = frame_cut(rgb, label_rows([(-6.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
+                          np.random.default_rng(seed))
+        assert row["cut_by_border"] and row["window_x"] < -6.0
+        assert 0.05 - 1e-9 <= row["x"] <= 0.95 and 0 < row["y"] < 1
+        beyond = int(-row["window_x"] / row["window_size"] * 32) - 1  # patch columns left of the frame
+        outside = patch_pixels(row)[:, :beyond].astype(int)
+        assert beyond >= 2 and np.abs(np.diff(outside, axis=1)).max() <= 1  # the frame's edge, replicated
+
+
 def test_negatives_never_cover_a_ball():
     balls = [(100.0, 100.0, 12.0), (400.0, 300.0, 30.0), (600.0, 50.0, 8.0)]
     rgb = ball_frame(*balls[0])
@@ -89,6 +110,32 @@ def test_negatives_never_cover_a_ball():
         x0, y0, s = n["window_x"], n["window_y"], n["window_size"]
         for cx, cy, r in balls:
             assert x0 + s <= cx - r or x0 >= cx + r or y0 + s <= cy - r or y0 >= cy + r
+
+
+def test_hard_negatives_sit_on_blobs_and_line_crossings_never_on_the_ball():
+    rgb = ball_frame(320.0, 240.0, 15.0)  # the labelled ball: high contrast, so blobs lie on it too
+    yy, xx = np.mgrid[0:480, 0:640]
+    rgb[(xx - 150) ** 2 + (yy - 120) ** 2 <= 10 ** 2] = (20, 20, 20)  # a dark spot (a robot's foot)
+    rgb[:, 500:505] = 255  # two field lines crossing at (502, 402)
+    rgb[400:405, :] = 255
+    candidates = hard_candidates(rgb)
+    assert len(candidates) == 40 and (np.diff(candidates[:, 2]) != 0).any()  # several scales
+    near = lambda x, y: candidates[np.hypot(candidates[:, 0] - x, candidates[:, 1] - y) <= 4]  # noqa: E731
+    assert len(near(150, 120)) and len(near(502, 402))
+    assert (np.hypot(candidates[:, 0] - 320, candidates[:, 1] - 240) <= 15).any()
+    assert near(150, 120)[:, 2].max() > 8  # the spot at its own size, not only at its rim
+    config = PatchesConfig(negatives_per_frame=40, hard_fraction=1.0, max_overlap=0.0)
+    rows = frame_cut(rgb, label_rows([(320.0, 240.0, 15.0)]), config, np.random.default_rng(3))
+    hard = [r for r in rows if r["kind"] == "hard"]
+    assert len(hard) >= 20
+    covers = lambda r, x, y: (r["window_x"] <= x <= r["window_x"] + r["window_size"]  # noqa: E731
+                              and r["window_y"] <= y <= r["window_y"] + r["window_size"])
+    assert any(covers(r, 150, 120) for r in hard) and any(covers(r, 502, 402) for r in hard)
+    for r in hard:  # blobs lie on the ball, but no window may cover any of it
+        x0, y0, side = r["window_x"], r["window_y"], r["window_size"]
+        assert x0 + side <= 305 or x0 >= 335 or y0 + side <= 225 or y0 >= 255
+    again = frame_cut(rgb, label_rows([(320.0, 240.0, 15.0)]), config, np.random.default_rng(3))
+    assert [r["pixels"] for r in again] == [r["pixels"] for r in rows]  # deterministic for a seed
 
 
 def test_cut_patches_end_to_end_and_deterministic(tmp_path):
