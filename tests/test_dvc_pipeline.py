@@ -1,12 +1,15 @@
-"""End to end through DVC: ``dvc repro extract`` runs simulate and extract on a small preset,
-and a second ``dvc repro`` does nothing."""
+"""End to end through DVC on small presets: ``dvc repro extract`` runs simulate and extract and a
+second run does nothing; ``dvc repro split`` goes through the CVAT import and the splits survive
+a push / pull through a remote; the real-image recipe splits the RoboEireann frames."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import yaml
 
@@ -28,13 +31,14 @@ def project(tmp_path: Path) -> Path:
     """A copy of the project (code, dvc.yaml, params.yaml) in its own git + DVC repository."""
     repo = tmp_path / "repo"
     repo.mkdir()
-    for name in ("pipeline", "dvc.yaml", "params.yaml", ".dvc", "data"):
+    for name in ("pipeline", "dvc.yaml", "params.yaml", ".dvc"):
         src = ROOT / name
         if src.is_dir():
-            shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__", "tmp", "cache",
-                                                                             "sim", "frames"))
+            shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__", "tmp", "cache"))
         else:
             shutil.copy(src, repo / name)
+    (repo / "data").mkdir()
+    shutil.copy(ROOT / "data" / ".gitignore", repo / "data" / ".gitignore")  # outputs are the stages' to make
     params = yaml.safe_load((repo / "params.yaml").read_text())
     # 4 logs over 2 conditions: formats alternate per round of conditions (bhuman, bhuman, mcap, mcap).
     params["simulate"].update(logs=4, frames_per_log=20, environments=["indoor", "outdoor_sun"])
@@ -64,3 +68,53 @@ def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(pro
     assert (project / "dvc.lock").read_text() == lock
     status = run(["dvc", "status", "extract"], project)
     assert "up to date" in status
+
+
+def _set_params(repo: Path, **sections: dict) -> None:
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    for section, values in sections.items():
+        params[section].update(values)
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def test_dvc_repro_split_then_share_the_splits_through_a_remote(project: Path, tmp_path: Path):
+    # Six logs per condition's worth of groups: 3 per condition over 2 conditions -> 1/1/1 each.
+    _set_params(project, simulate={"logs": 6, "frames_per_log": 60}, extract={"every_nth": 10})
+    out = run(["dvc", "repro", "split"], project)
+    for stage in ("simulate", "extract", "prelabel", "demo-refined", "refine", "split"):
+        assert f"Running stage '{stage}'" in out
+    splits = project / "data" / "splits"
+    manifest = pd.read_csv(splits / "manifest.csv")
+    assert (manifest.groupby("group")["split"].nunique() == 1).all()
+    assert set(manifest["split"]) == {"train", "val", "test"}
+    audit = json.loads((project / "reports" / "refine" / "audit.json").read_text())
+    assert audit["frames_reviewed"] == len(FramesStore(project / "data" / "frames"))
+    before = {p.name: p.read_bytes() for p in splits.iterdir()}
+
+    # A teammate's round trip: push to a remote, lose the data and the cache, pull it back.
+    remote = tmp_path / "remote"
+    run(["dvc", "remote", "add", "-d", "team", str(remote)], project)
+    run(["dvc", "push", "split"], project)
+    shutil.rmtree(splits)
+    shutil.rmtree(project / ".dvc" / "cache")
+    run(["dvc", "pull", "split"], project)
+    assert {p.name: p.read_bytes() for p in splits.iterdir()} == before
+    assert "up to date" in run(["dvc", "status", "split"], project)
+
+
+SHARED = ROOT.parent / "shared" / "data" / "spl-roboeireann"
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/spl-roboeireann (real NAO frames) is not here")
+def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
+    # The README's recipe for a folder of images with YOLO labels as the refined set.
+    _set_params(project, simulate={"logs": 1, "frames_per_log": 20, "environments": ["indoor"]},
+                extract={"input": str(SHARED / "images")}, refine={"refined": str(SHARED / "labels")},
+                split={"group_by": "sequence"})
+    run(["dvc", "repro", "split"], project)
+    manifest = pd.read_csv(project / "data" / "splits" / "manifest.csv")
+    assert manifest["frame_id"].nunique() == 291
+    assert (manifest["label"] == 1).sum() == 261  # every labelled ball of the dataset
+    assert (manifest.groupby("group")["split"].nunique() == 1).all()
+    summary = json.loads((project / "reports" / "split" / "summary.json").read_text())
+    assert all(s["positives"] > 0 and s["groups"] >= 3 for s in summary["splits"].values())
