@@ -197,3 +197,21 @@ def test_real_frames_with_yolo_labels_as_the_refined_set(tmp_path):
     assert result.audit["frames_reviewed"] == 291
     assert (result.labels["cls"] == "ball").sum() == 261
     assert result.audit["classes"]["ball"]["added"] == 261
+
+
+def test_cli_refuses_a_bad_refined_set_and_keeps_the_previous_outputs(frames, tmp_path, capsys):
+    from pipeline.cli import main
+    from pipeline.store import write_table
+
+    frames_dir, pseudo, _ = frames
+    write_table(tmp_path / "pseudo.parquet", pseudo, schema.LABELS)
+    good = tmp_path / "good"
+    export_labels(frames_dir, pseudo, "cvat", good, images=False, progress=False)
+    args = ["--quiet", "import-labels", "--frames", str(frames_dir), "--pseudo", str(tmp_path / "pseudo.parquet"),
+            "--out", str(tmp_path / "labels"), "--report", str(tmp_path / "report")]
+    assert main([*args, "--refined", str(good)]) == 0
+    before = {p.name: p.read_bytes() for p in (tmp_path / "labels").iterdir()}
+    bad = _cvat(tmp_path, '<box label="ball" xtl="1" ytl="1" xbr="9" ybr="9"/>', name="unknown.png")
+    assert main([*args, "--refined", str(bad)]) == 1
+    assert "unknown.png' is not in the frames store" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in (tmp_path / "labels").iterdir()} == before
