@@ -202,7 +202,7 @@ def _sample_look(environment: str, rng: np.random.Generator) -> _Look:
             light_dir=_direction(math.radians(u(4, 14)), az),
             cast_shadows=False,  # after sunset the light is diffuse: contact shadows only
             contact=u(0.2, 0.3),
-            gain=u(1.0, 1.3),
+            gain=u(2.2, 3.0),  # auto exposure lifts the dark scene (and its read noise)
             contrast=u(0.7, 0.85),
             read_noise=u(3.0, 5.0),
             shot_noise=u(0.05, 0.09),
