@@ -114,11 +114,12 @@ def test_different_seed_or_environment_differs():
 
 
 def test_environments_differ_as_intended():
-    """Dusk is dark, outdoor sun is contrasty, white balance casts its brightest (mostly
-    neutral: lines, robots, ball) pixels in a colour; every environment renders."""
+    """Dusk is noisy (dim light under high gain) and flat, outdoor sun is contrasty, white
+    balance casts its brightest (mostly neutral: lines, robots, ball) pixels in a colour;
+    every environment renders."""
     stats = {}
     for env in ENVIRONMENTS:
-        lum, spread, cast = [], [], []
+        lum, spread, cast, noise = [], [], [], []
         for seed in (0, 1):
             for upper, _ in frames(seed, env, 12, upper_size=(320, 240), lower_size=(160, 120))[5::6]:
                 px = upper.rgb.reshape(-1, 3).astype(np.float32)
@@ -127,8 +128,11 @@ def test_environments_differ_as_intended():
                 spread.append(np.percentile(y, 95) - np.percentile(y, 5))
                 top = px[y >= np.percentile(y, 98)].mean(0)
                 cast.append((top.max() - top.min()) / top.mean())
-        stats[env] = {"lum": np.mean(lum), "spread": np.mean(spread), "cast": np.mean(cast)}
-    assert stats["dusk"]["lum"] < 0.75 * stats["indoor"]["lum"], stats
+                luma = y.reshape(upper.rgb.shape[:2])
+                noise.append(np.median(np.abs(luma - cv2.GaussianBlur(luma, (0, 0), 1.0))))
+        stats[env] = {"lum": np.mean(lum), "spread": np.mean(spread), "cast": np.mean(cast), "noise": np.mean(noise)}
+    assert stats["dusk"]["noise"] > 1.6 * stats["indoor"]["noise"], stats
+    assert stats["dusk"]["spread"] < 0.85 * stats["indoor"]["spread"], stats
     assert stats["outdoor_sun"]["spread"] > 1.3 * stats["indoor"]["spread"], stats
     assert stats["white_balance"]["cast"] > 2.0 * stats["indoor"]["cast"], stats
 
