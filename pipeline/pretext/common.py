@@ -18,9 +18,11 @@ def grayscale(images: torch.Tensor) -> torch.Tensor:
 
 
 class Decoder(nn.Module):
-    """Feature map [N, C, S/8, S/8] -> [N, out, S, S] in 0..1: three stride-2 transposed convs
-    (kernel 4, pad 1: exact doubling without the checkerboard of kernel 2) with ReLU, then a
-    3x3 conv to the output channels and a sigmoid (the targets lie in 0..1)."""
+    """Feature map [N, C, S/8, S/8] -> [N, out, S, S]: three stride-2 transposed convs (kernel
+    4, pad 1: exact doubling without the checkerboard of kernel 2) with ReLU, then a 3x3 conv to
+    the output channels. The output is linear although the targets lie in 0..1: behind a
+    sigmoid, mostly-dark edge targets drove the logits into saturation and the decoder froze
+    at black; MSE on a linear output has no such trap."""
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
@@ -34,7 +36,7 @@ class Decoder(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.net(features))
+        return self.net(features)
 
 
 class GrayEncoderDecoder(nn.Module):

@@ -1,9 +1,11 @@
 """Edge pretext task: predict the Sobel gradient magnitude of the grayscale patch (MSE).
 
 The target is ``cv2.Sobel`` (ksize 3, OpenCV's default reflect-101 border) of the luma in 0..1,
-magnitude sqrt(gx^2 + gy^2) divided by its largest possible value, sqrt(20) (gx = 4 and gy = 2
-at once, e.g. a bright right column plus bright bottom-middle pixel), so every target lies in
-0..1 and targets of dark and bright patches are on one scale.
+magnitude sqrt(gx^2 + gy^2), divided per patch by its strongest edge (but by no less than
+``EDGE_FLOOR``, so sensor noise on a flat patch stays faint): every target lies in 0..1 and
+the edges of a dusk patch count as much as those of a sunlit one. Divided by the largest
+possible magnitude instead (sqrt(20)), the field's typical edges give targets near 0.03 and
+the decoder learns to output black.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pipeline.models.task import Labels, Task
 from pipeline.pretext.common import GrayEncoderDecoder, grayscale
 
 SOBEL_MAX = math.sqrt(20.0)  # max |(gx, gy)| of the 3x3 Sobel on values in 0..1
+EDGE_FLOOR = 0.5  # the magnitude of a step of 1/8 of the range: weaker patches are not stretched
 
 
 def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
@@ -38,9 +41,12 @@ def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
 
 
 def edge_targets(images: torch.Tensor) -> torch.Tensor:
-    """Raw RGB patches [N, 3, S, S] (0..255) -> edge targets [N, 1, S, S] on the same device."""
+    """Raw RGB patches [N, 3, S, S] (0..255) -> edge targets [N, 1, S, S] in 0..1 on the same
+    device: the Sobel magnitude over the patch's strongest edge (at least ``EDGE_FLOOR``)."""
     gray = grayscale(images)[:, 0].cpu().numpy() / np.float32(255)
-    return torch.from_numpy(sobel_magnitude(gray)).unsqueeze(1).to(images.device)
+    magnitude = sobel_magnitude(gray) * np.float32(SOBEL_MAX)
+    peak = np.maximum(magnitude.max(axis=(1, 2), keepdims=True), np.float32(EDGE_FLOOR))
+    return torch.from_numpy(magnitude / peak).unsqueeze(1).to(images.device)
 
 
 class EdgeTask(Task):

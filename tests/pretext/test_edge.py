@@ -9,16 +9,28 @@ import numpy as np
 import torch
 
 from pipeline.pretext import SOBEL_MAX, edge_targets, grayscale, sobel_magnitude
+from pipeline.pretext.edge import EDGE_FLOOR
 
 
 def test_step_edge_has_the_expected_value_and_location():
     patch = torch.zeros(1, 3, 32, 32)
     patch[..., 16:] = 255  # dark left half, bright right half: the step lies between columns 15 and 16
     edges = edge_targets(patch)[0, 0].numpy()
-    # gx = (1 - 0) * (1 + 2 + 1) = 4 on both columns next to the step, on every row (reflected border).
+    # gx = (1 - 0) * (1 + 2 + 1) = 4 on both columns next to the step, on every row (reflected
+    # border): the patch's strongest edge, so the target is 1 there.
     expected = np.zeros((32, 32), np.float32)
-    expected[:, 15:17] = 4 / SOBEL_MAX
+    expected[:, 15:17] = 1.0
     np.testing.assert_allclose(edges, expected, atol=1e-6)
+    np.testing.assert_allclose(sobel_magnitude(patch[:, 0].numpy() / 255)[0], expected * 4 / SOBEL_MAX, atol=1e-6)
+
+
+def test_edges_are_scaled_per_patch_but_faint_patches_are_not_stretched():
+    patch = torch.zeros(2, 3, 32, 32)
+    patch[0, :, :, 16:] = 40  # a dim step (contrast 40/255: gx = 0.63 > EDGE_FLOOR)
+    patch[1, :, :, 16:] = 8  # a faint one (gx = 0.125 < EDGE_FLOOR)
+    edges = edge_targets(patch)[:, 0].numpy()
+    assert np.isclose(edges[0].max(), 1.0)
+    assert np.isclose(edges[1].max(), 4 * 8 / 255 / EDGE_FLOOR, atol=1e-5)
 
 
 def test_stacked_computation_equals_per_patch_cv2_sobel():
