@@ -119,3 +119,37 @@ stages:
     metrics:
       - reports/split/summary.json:
           cache: false
+
+  pretrain:
+    foreach: ${pretext.tasks}
+    do:
+      desc: Self-supervised pretraining of the feature extractor on the ${item} pretext task
+      cmd: >-
+        python -m pipeline pretrain --task ${item} --splits data/splits --out models/pretext/${item}.pt
+        --metrics metrics/pretext/${item}.csv --figure reports/pretext/${item}.png
+        --live metrics/pretext/${item} --resume
+      deps:
+        - data/splits
+        - pipeline/pretrain.py
+        - pipeline/training.py
+        - pipeline/models
+        - pipeline/pretext
+        - pipeline/plots.py
+      params:
+        - train
+        - pretext.model
+        - pretext.${item}
+      outs:
+        - models/pretext/${item}.pt
+        - reports/pretext/${item}.png
+      metrics:
+        - metrics/pretext/${item}/metrics.json:
+            cache: false
+      plots:
+        - metrics/pretext/${item}.csv:
+            cache: false
+            x: epoch
+            y: val_loss
+        - metrics/pretext/${item}/plots/metrics:
+            cache: false
+            x: step

@@ -64,3 +64,24 @@ split:
   fractions: {train: 0.7, val: 0.15, test: 0.15}
   group_by: source       # source (log / video / folder), sequence (image-name prefix), frame (independent stills)
   seed: 0
+
+pretext:
+  tasks: [colorization, edge, triplet]   # one pretrain@<task> stage each: add or drop names here
+  model: {norm: group}                   # ModelConfig overrides shared by every task
+  colorization: {}
+  edge: {}
+  triplet: {embedding_dim: 64, margin: 0.2, ball_anchors_only: true}   # a task may add train: {epochs: ...}
+
+train:                   # the one training loop (pretext, fine-tuning)
+  epochs: 10
+  batch_size: 64         # the demo's ~2,100 train patches: 33 steps an epoch
+  lr: 0.002
+  weight_decay: 0.0001
+  schedule: cosine       # or constant; per step, after warmup
+  warmup_epochs: 1
+  early_stopping: 3      # epochs without a better val loss; 0 = off
+  seed: 0
+  device: auto           # auto = CUDA when present
+  amp: true              # mixed precision, CUDA only
+  threads: 0             # 0 = torch's default
+  max_batches_per_epoch: 0   # 0 = all

@@ -104,6 +104,15 @@ def _split(args: argparse.Namespace) -> None:
     print(result.text())
 
 
+def _pretrain(args: argparse.Namespace) -> None:
+    from pipeline.pretrain import load_config, pretrain
+
+    config = load_config(args.params, args.task, {"epochs": args.epochs, "seed": args.seed, "device": args.device})
+    result = pretrain(Path(args.splits), args.task, Path(args.out), Path(args.metrics), Path(args.figure), config,
+                      resume=args.resume, progress=not args.quiet, live_dir=Path(args.live) if args.live else None)
+    print(result.summary())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -184,6 +193,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="override split.seed")
     p.add_argument("--report", metavar="DIR", help="also write summary.json here (for dvc metrics)")
     p.set_defaults(run=_split)
+
+    p = sub.add_parser("pretrain", help="self-supervised pretraining of the feature extractor on one pretext task",
+                       description="Train the feature extractor on one pretext task (train split; val for early "
+                                   "stopping); writes the checkpoint, per-epoch curves and a figure.")
+    p.add_argument("--task", required=True, help="pretext task (one of pretext.tasks): colorization, edge, triplet")
+    p.add_argument("--splits", required=True, help="folder written by split (patches.parquet + manifest.csv)")
+    p.add_argument("--out", required=True, help="checkpoint file (replaced atomically)")
+    p.add_argument("--metrics", required=True, help="per-epoch curves CSV")
+    p.add_argument("--figure", required=True, help="PNG of inputs, targets and predictions")
+    p.add_argument("--live", metavar="DIR", help="dvclive folder (plots/metrics/*.tsv, metrics.json)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
+    p.add_argument("--epochs", type=int, help="override train.epochs")
+    p.add_argument("--seed", type=int, help="override train.seed")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")
+    p.set_defaults(run=_pretrain)
     return parser
 
 

@@ -77,6 +77,21 @@ def batch_hard_triplet_loss(embeddings: torch.Tensor, labels: torch.Tensor, marg
     return hinge.mean(), (hinge > 0).float().mean()
 
 
+def separation_auc(embeddings: torch.Tensor, labels: torch.Tensor) -> float:
+    """How well the embedding tells balls from the rest: the AUC of the cosine similarity to the
+    batch's mean ball embedding (1 = every ball closer than every non-ball; NaN without both).
+
+    Batch-hard loss stays near the margin even when the embedding separates well (the hardest
+    triplet of a batch is a mislabelled or half-hidden ball), so the loss alone undersells it."""
+    balls = labels == 1
+    if balls.all() or not balls.any():
+        return float("nan")
+    similarity = embeddings @ F.normalize(embeddings[balls].mean(0), dim=0)
+    pos, neg = similarity[balls], similarity[~balls]
+    greater = (pos[:, None] > neg[None, :]).float().mean() + 0.5 * (pos[:, None] == neg[None, :]).float().mean()
+    return greater.item()
+
+
 class PKSampler:
     """Index batches of K patches from each of P classes (Hermans et al.'s P x K batches).
 
@@ -139,7 +154,8 @@ class TripletTask(Task):
         label = targets["label"]
         anchors = label == 1 if self.ball_anchors_only else None
         loss, active = batch_hard_triplet_loss(outputs, label, self.margin, anchors)
-        return loss, {"loss": loss.item(), "active_triplets": active.item()}
+        return loss, {"loss": loss.item(), "active_triplets": active.item(),
+                      "separation_auc": separation_auc(outputs.detach(), label)}
 
     def batches(self, labels: np.ndarray, batch_size: int, rng: np.random.Generator) -> Iterator[np.ndarray]:
         """P x K batches of ``batch_size`` // P patches per class, covering the dataset about once."""

@@ -1,0 +1,236 @@
+"""Training throughput (patches/s: batch from resident uint8 data, targets, forward, loss, backward,
+AdamW step) of the full detector (both heads, DetectionTask) and of each pretext model, against
+a plain reference: the same layers as a straightforward ``nn.Sequential`` (float32, NCHW
+contiguous, BatchNorm, default threads, input normalised by a separate op).
+
+    python benchmarks/train_throughput.py                     # CPU (+ CUDA when present), ~2-3 min
+    python benchmarks/train_throughput.py --sizes 256 --steps 5 --models detector
+    python benchmarks/train_throughput.py --device cuda --sizes 512 1024 4096
+
+Both sides run the identical data path (index into the same uint8 tensor, the task's targets and
+loss), so the ratio measures the model's layers and layout. Every number is the median of
+``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps, alternating ours /
+reference so that a noisy machine slows both alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig  # noqa: E402
+from pipeline.pretext import TASKS  # noqa: E402
+from pipeline.pretext.common import grayscale  # noqa: E402
+from pipeline.training import PatchData  # noqa: E402
+
+MODELS = ("detector", "colorization", "edge", "triplet")
+
+
+# ---------------------------------------------------------------------------------------------
+# The reference: the same layers, written plainly.
+
+
+class RefNormalize(nn.Module):
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(config.mean).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(config.std).view(1, 3, 1, 1))
+
+    def forward(self, x):
+        return (x.float() - self.mean) / self.std
+
+
+class RefResidual(nn.Module):
+    def __init__(self, body: nn.Module):
+        super().__init__()
+        self.body = body
+
+    def forward(self, x):
+        return torch.relu(x + self.body(x))
+
+
+def ref_separable(cin: int, cout: int, residual: bool = False) -> nn.Module:
+    body = nn.Sequential(nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+                         nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout))
+    return RefResidual(body) if residual else nn.Sequential(body, nn.ReLU())
+
+
+def ref_extractor(config: ModelConfig) -> nn.Sequential:
+    c1, c2, c3 = config.channels
+    split = config.backbone_layers // 3
+    res = [ref_separable(c3, c3, True) for _ in range(config.backbone_layers)]
+    return nn.Sequential(RefNormalize(config),
+                         ref_separable(3, c1), ref_separable(c1, c2), nn.MaxPool2d(2),
+                         ref_separable(c2, c3), *res[:split], nn.MaxPool2d(2),
+                         *res[split:], nn.MaxPool2d(2))
+
+
+def ref_mlp(sizes) -> nn.Sequential:
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class RefDetector(nn.Module):
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.extractor = ref_extractor(config)
+        self.classifier = ref_mlp([config.feature_dim, *config.classifier_hidden, 1])
+        self.regressor = nn.Sequential(ref_mlp([config.feature_dim, *config.regressor_hidden, 3]), nn.Sigmoid())
+
+    def forward(self, x):
+        f = self.extractor(x).flatten(1)
+        return self.classifier(f)[:, 0], self.regressor(f)
+
+
+class RefEncoderDecoder(nn.Module):
+    def __init__(self, config: ModelConfig, out_channels: int):
+        super().__init__()
+        c = config.channels[-1]
+        self.net = nn.Sequential(
+            ref_extractor(config),
+            nn.ConvTranspose2d(c, c, 4, stride=2, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(c, c // 2, 4, stride=2, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(c // 2, c // 4, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c // 4, out_channels, 3, padding=1), nn.Sigmoid())
+
+    def forward(self, x):
+        return self.net(grayscale(x).expand(-1, 3, -1, -1).contiguous())
+
+
+class RefEmbedding(nn.Module):
+    def __init__(self, config: ModelConfig, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(ref_extractor(config), nn.Flatten(), nn.Linear(config.feature_dim, dim))
+
+    def forward(self, x):
+        return nn.functional.normalize(self.net(x), dim=1)
+
+
+def build(name: str, config: ModelConfig):
+    """(task, our model, the reference model)."""
+    task = DetectionTask() if name == "detector" else TASKS[name]()
+    ours = task.build(FeatureExtractor(config))
+    if name == "detector":
+        ref = RefDetector(config)
+    elif name == "triplet":
+        ref = RefEmbedding(config, task.embedding_dim)
+    else:
+        ref = RefEncoderDecoder(config, 3 if name == "colorization" else 1)
+    return task, ours, ref
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def synthetic_data(n: int, size: int, device: torch.device) -> PatchData:
+    g = torch.Generator().manual_seed(0)
+    low = torch.randint(0, 256, (n, 3, size // 4, size // 4), generator=g).float()
+    images = nn.functional.interpolate(low, size=size, mode="bilinear", align_corners=False).round().to(torch.uint8)
+    images = images.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # NHWC storage, as PatchData keeps it
+    labels = torch.arange(n) % 2
+    xyr = torch.rand(n, 3, generator=g) * 0.5 + 0.25
+    xyr[labels == 0] = float("nan")
+    ids = np.array([f"p{i}" for i in range(n)])
+    return PatchData(images, labels, xyr, ids, np.full(n, "x"), np.full(n, "train")).to(device)
+
+
+def make_step(task, model, data: PatchData, batch: int, device: torch.device, amp: bool, contiguous_input: bool):
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    scaler = torch.amp.GradScaler(device.type, enabled=amp)
+    rng = np.random.default_rng(0)
+    n = len(data)
+
+    def step():
+        index = torch.from_numpy(rng.integers(0, n, batch)).to(device)
+        images, labels = data.batch(index)
+        if contiguous_input:
+            images = images.contiguous()
+        with torch.autocast(device.type, enabled=amp):
+            loss, _ = task.loss(model(images), task.targets(images, labels))
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+
+    return step
+
+
+def timed(step, steps: int, device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
+
+
+def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: int, reference: bool) -> None:
+    config = ModelConfig()
+    amp = device.type == "cuda"
+    data = synthetic_data(4096, config.patch_size, device)
+    print(f"\n== {device.type}" + (f" ({torch.cuda.get_device_name()})" if device.type == "cuda" else "")
+          + f": torch {torch.__version__}, threads {torch.get_num_threads()}, os.cpu_count() {os.cpu_count()}"
+          + (", amp float16" if amp else ", float32"))
+    head = f"{'model':<13}{'batch':>6}{'ours p/s':>12}" + (f"{'ref p/s':>12}{'ratio':>8}" if reference else "")
+    print(head)
+    ratios = []
+    for name in models:
+        for batch in sizes:
+            torch.manual_seed(0)
+            task, ours, ref = build(name, config)
+            contestants = {"ours": make_step(task, ours.to(device), data, batch, device, amp, False)}
+            if reference:
+                contestants["ref"] = make_step(task, ref.to(device), data, batch, device, False, True)
+            for step in contestants.values():
+                timed(step, warmup, device)
+            times = {k: [] for k in contestants}
+            for _ in range(repeats):
+                for k, step in contestants.items():
+                    times[k].append(timed(step, steps, device))
+            rate = {k: batch * steps / statistics.median(v) for k, v in times.items()}
+            line = f"{name:<13}{batch:>6}{rate['ours']:>12,.0f}"
+            if reference:
+                ratios.append(rate["ours"] / rate["ref"])
+                line += f"{rate['ref']:>12,.0f}{ratios[-1]:>7.2f}x"
+            print(line, flush=True)
+    if ratios:
+        print(f"geometric mean ratio ours/reference on {device.type}: {statistics.geometric_mean(ratios):.2f}x "
+              f"(min {min(ratios):.2f}x)")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
+    p.add_argument("--sizes", nargs="+", type=int, default=[64, 128, 256, 512])
+    p.add_argument("--steps", type=int, default=3, help="timed steps per run (default %(default)s)")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3, help="timed runs; the median counts (default %(default)s)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help="auto: the CPU, then CUDA when present")
+    p.add_argument("--no-reference", action="store_true")
+    args = p.parse_args(argv)
+    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    if args.device != "auto":
+        devices = [torch.device(args.device)]
+    for device in devices:
+        run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference)
+
+
+if __name__ == "__main__":
+    main()

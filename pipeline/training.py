@@ -1,0 +1,540 @@
+"""The one training loop of the project: pretext pretraining, detector fine-tuning and the MAML
+stage's bookkeeping all train a ``Task`` (pipeline.models.task) through :func:`fit`.
+
+What the loop guarantees:
+
+* Data: :class:`PatchData` holds the patches once, as one uint8 tensor [N, 3, S, S] (moved to the
+  GPU when there is one, so batches never cross the bus); a batch is an index into it, and
+  augmentation runs on the batch tensor.
+* Reproducibility: the model is initialised from ``seed``; epoch ``e``'s data order comes from a
+  numpy Generator seeded with (seed, e) and its augmentation from a torch Generator seeded the
+  same way, so no RNG stream runs across epochs and a resumed run sees exactly the batches an
+  uninterrupted one would. On the CPU a resumed run ends bit-identical to an uninterrupted one.
+* A training state is written atomically after every epoch (model, optimizer, scheduler, AMP
+  scaler, global RNG states, epoch, best validation loss and its weights, early-stopping
+  counter, history); ``resume=True`` continues from it.
+* Early stopping on the validation loss (``early_stopping`` epochs without improvement); the
+  model returned holds the best epoch's weights.
+* A NaN / inf loss stops training with a PipelineError naming the epoch and batch.
+* Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, seconds, lr), written
+  atomically, and the same values through dvclive (``plots/metrics/*.tsv`` + ``metrics.json``).
+
+dvclive and resuming: ``Live(resume=True)`` continues from the step in its own ``metrics.json``
+and appends to its TSVs, so a crash between dvclive's write and the checkpoint's leaves
+duplicated or missing rows. The loop therefore never uses dvclive's resume: the history lives in
+the checkpoint, and a resumed run starts a fresh ``Live`` (which clears its folder) and replays
+that history first. dvclive is used with ``save_dvc_exp=False, dvcyaml=None``: it writes
+nothing outside its folder, needs no Git repository and never touches ``dvc.yaml``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import logging
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from pipeline.errors import InputError, PipelineError
+from pipeline.models.task import Task
+from pipeline.store import atomic_file
+
+log = logging.getLogger(__name__)
+
+SCHEDULES = ("cosine", "constant")
+DEVICES = ("auto", "cpu", "cuda")
+STATE_FORMAT = "ssl-ball-train-state"
+STATE_VERSION = 1
+# Settings a resumed run may change: they do not change the maths on the CPU.
+_RESUMABLE_CHANGES = ("device", "threads", "early_stopping")
+
+
+@dataclass
+class TrainConfig:
+    """``train`` section of params.yaml (a stage may override single values)."""
+
+    epochs: int = 10
+    batch_size: int = 256
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    schedule: str = "cosine"  # cosine (to 0 after the warmup) or constant
+    warmup_epochs: float = 0.5  # linear warmup from 0, in epochs (fractions allowed)
+    early_stopping: int = 0  # epochs without a better validation loss before stopping; 0 = off
+    seed: int = 0
+    device: str = "auto"  # auto = CUDA when present, else CPU
+    amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
+    threads: int = 0  # torch CPU threads; 0 = torch's default
+    max_batches_per_epoch: int = 0  # 0 = every batch; caps train and validation batches per epoch
+
+    def validate(self) -> list[str]:
+        problems = []
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not (self.lr >= 0 and math.isfinite(self.lr)):
+            problems.append(f"lr: must be a finite number >= 0, got {self.lr}")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            problems.append(f"weight_decay: must be a finite number >= 0, got {self.weight_decay}")
+        if self.schedule not in SCHEDULES:
+            problems.append(f"schedule: must be one of {list(SCHEDULES)}, got {self.schedule!r}")
+        if not 0 <= self.warmup_epochs <= self.epochs:
+            problems.append(f"warmup_epochs: must be in 0..epochs ({self.epochs}), got {self.warmup_epochs}")
+        for name in ("early_stopping", "threads", "max_batches_per_epoch", "seed"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.device not in DEVICES:
+            problems.append(f"device: must be one of {list(DEVICES)}, got {self.device!r}")
+        return problems
+
+    def checked(self) -> TrainConfig:
+        problems = self.validate()
+        if problems:
+            raise PipelineError("invalid training settings:\n  " + "\n  ".join(f"train.{p}" for p in problems))
+        return self
+
+
+def select_device(name: str = "auto") -> torch.device:
+    """``auto``: CUDA when present, else the CPU; ``cuda`` without a GPU is an error, not a fallback."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise PipelineError("train.device: cuda was asked for, but torch sees no CUDA GPU (use auto or cpu)")
+    if name not in DEVICES:
+        raise PipelineError(f"train.device: must be one of {list(DEVICES)}, got {name!r}")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python's, numpy's and torch's global generators (model initialisation draws from torch's)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def epoch_rng(seed: int, epoch: int, stream: int = 0) -> np.random.Generator:
+    """The data-order generator of one epoch: a pure function of (seed, epoch), so resuming at
+    epoch ``e`` reproduces the order without replaying epochs 0..e-1."""
+    return np.random.default_rng([seed, epoch, stream])
+
+
+def epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    """The augmentation generator of one epoch (CPU; augment moves its draws to the device)."""
+    return torch.Generator().manual_seed(int(epoch_rng(seed, epoch, 1).integers(2**62)))
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+
+
+@dataclass
+class PatchData:
+    """Patches held in memory: ``images`` uint8 [N, 3, S, S] (channels_last), ``labels`` int64 [N] (1 ball),
+    ``xyr`` float32 [N, 3] (fractions of the side, NaN where no ball), plus per-patch numpy
+    metadata (ids, conditions, split). Index it with an array to get a subset."""
+
+    images: torch.Tensor
+    labels: torch.Tensor
+    xyr: torch.Tensor
+    patch_ids: np.ndarray
+    conditions: np.ndarray
+    splits: np.ndarray  # "train" / "val" / "test", or "" where unknown
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.images.device
+
+    @property
+    def size(self) -> int:
+        return int(self.images.shape[-1])
+
+    @property
+    def labels_np(self) -> np.ndarray:
+        return self.labels.cpu().numpy()
+
+    @classmethod
+    def from_table(cls, patches: pd.DataFrame, splits: pd.Series | np.ndarray | None = None,
+                   path: str | Path = "patches") -> PatchData:
+        """From a PATCHES table (pipeline.schema): the pixel bytes of all rows joined once and
+        viewed as one [N, S, S, 3] array (no per-row decode), then transposed to NCHW."""
+        n = len(patches)
+        sizes = patches["size"].to_numpy() if n else np.zeros(0, np.int32)
+        if n and (sizes != sizes[0]).any():
+            raise InputError(path, f"patches of several sizes {sorted(set(sizes.tolist()))}; one model takes one size")
+        size = int(sizes[0]) if n else 32
+        raw = b"".join(patches["pixels"].tolist())
+        if len(raw) != n * size * size * 3:
+            raise InputError(path, f"pixel bytes do not match {n} patches of {size}x{size}x3 "
+                                   f"({len(raw)} bytes); the table is damaged")
+        hwc = np.frombuffer(raw, np.uint8).reshape(n, size, size, 3)
+        # NCHW view of the NHWC buffer = channels_last, the layout the model computes in (indexing keeps it).
+        images = torch.from_numpy(hwc.copy()).permute(0, 3, 1, 2)
+        xyr = patches[["x", "y", "r"]].to_numpy(np.float32) if n else np.zeros((0, 3), np.float32)
+        cond = patches["condition"].fillna("unknown").astype(str).to_numpy() if n else np.zeros(0, str)
+        split = np.asarray(splits, dtype=object).astype(str) if splits is not None else np.full(n, "", dtype=object)
+        return cls(images=images, labels=torch.from_numpy(np.array(patches["label"], dtype=np.int64)),
+                   xyr=torch.from_numpy(np.array(xyr, dtype=np.float32)), patch_ids=patches["patch_id"].to_numpy(str),
+                   conditions=cond, splits=np.asarray(split, dtype=str))
+
+    def subset(self, index) -> PatchData:
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)
+        t = torch.from_numpy(index.astype(np.int64)).to(self.device)
+        return PatchData(self.images[t], self.labels[t], self.xyr[t], self.patch_ids[index],
+                         self.conditions[index], self.splits[index])
+
+    def split(self, name: str) -> PatchData:
+        return self.subset(self.splits == name)
+
+    def to(self, device: torch.device | str) -> PatchData:
+        return PatchData(self.images.to(device), self.labels.to(device), self.xyr.to(device),
+                         self.patch_ids, self.conditions, self.splits)
+
+    def batch(self, index: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """(uint8 images [B, 3, S, S], {"label", "xyr"}) of the patches at ``index``, on the data's device."""
+        if not isinstance(index, torch.Tensor):
+            index = torch.from_numpy(np.asarray(index, dtype=np.int64))
+        index = index.to(self.device, non_blocking=True)
+        return self.images[index], {"label": self.labels[index], "xyr": self.xyr[index]}
+
+
+# --------------------------------------------------------------------------------------------
+# Results and the training state
+
+
+@dataclass
+class FitResult:
+    best_epoch: int  # 1-based; 0 when no epoch ran
+    best_val_loss: float
+    epochs_run: int
+    stopped_early: bool
+    history: list[dict]
+    state_path: Path  # the per-epoch training state (resume from it)
+    best_state: dict[str, torch.Tensor] = field(repr=False, default_factory=dict)  # the best epoch's weights
+
+    @property
+    def best_metrics(self) -> dict[str, float]:
+        for row in self.history:
+            if row["epoch"] == self.best_epoch:
+                return {k: float(v) for k, v in row.items() if isinstance(v, (int, float))}
+        return {}
+
+
+def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu", copy=True) for k, v in state.items()}
+
+
+def _rng_states() -> dict:
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    states = {
+        "python": random.getstate(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def _set_rng_states(states: dict) -> None:
+    version, internal, gauss = states["python"]
+    random.setstate((version, tuple(internal), gauss))
+    n = states["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def _fingerprint(task: Task, config: TrainConfig) -> dict:
+    settings = {k: v for k, v in asdict(config).items() if k not in _RESUMABLE_CHANGES}
+    params = {k: v for k, v in vars(task).items() if isinstance(v, (int, float, str, bool))}
+    return {"task": task.name, "task_params": params, "train": settings}
+
+
+def _load_state(path: Path) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for damaged files
+        raise InputError(path, f"unreadable training state ({type(e).__name__}: {e}); "
+                               "delete it to start afresh") from None
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise InputError(path, "not a training state of this pipeline")
+    if state.get("version") != STATE_VERSION:
+        raise InputError(path, f"training state version {state.get('version')!r}; this code reads {STATE_VERSION}")
+    return state
+
+
+def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
+    """Multiplier of ``config.lr`` at optimizer step ``step``: linear warmup, then cosine to 0 or flat."""
+    warmup = config.warmup_epochs * steps_per_epoch
+    if step < warmup:
+        return (step + 1) / warmup
+    if config.schedule == "constant":
+        return 1.0
+    total = config.epochs * steps_per_epoch
+    progress = min(1.0, (step - warmup) / max(1.0, total - warmup))
+    return 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics output
+
+
+def _columns(history: list[dict]) -> list[str]:
+    first = ["epoch", "train_loss", "val_loss"]
+    last = ["seconds", "lr"]
+    middle = sorted({k for row in history for k in row} - set(first) - set(last))
+    return first + middle + last
+
+
+def write_history_csv(path: str | Path, history: list[dict], columns: list[str] | None = None) -> None:
+    """The whole history as CSV, atomically (a crash never leaves a truncated file).
+
+    ``columns``: the header in this order (default: the training loop's epoch, train_loss,
+    val_loss, ..., seconds, lr); a row without a column's value leaves its cell empty."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, columns or _columns(history), lineterminator="\n", extrasaction="ignore")
+    writer.writeheader()
+    for row in history:
+        writer.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in row.items()})
+    with atomic_file(path, "w") as f:
+        f.write(buf.getvalue())
+
+
+class _Live:
+    """dvclive, started fresh and fed the history so far (see the module docstring), or nothing."""
+
+    def __init__(self, directory: Path | None, history: list[dict]):
+        self.live = None
+        if directory is None:
+            return
+        from dvclive import Live
+
+        logging.getLogger("dvclive").setLevel(logging.WARNING)
+        self.live = Live(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
+        for row in history:
+            self.log(row)
+
+    def log(self, row: dict) -> None:
+        if self.live is None:
+            return
+        for k, v in row.items():
+            if k != "epoch" and isinstance(v, (int, float)):
+                self.live.log_metric(k, v)
+        self.live.next_step()
+
+    def close(self) -> None:
+        if self.live is not None:
+            self.live.end()
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+
+
+@contextlib.contextmanager
+def _threads(n: int):
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _mean(totals: dict[str, float], count: int) -> dict[str, float]:
+    return {k: v / max(count, 1) for k, v in totals.items()}
+
+
+def _nonfinite(what: str, epoch: int, batch: int, batches: int, value: float, lr: float) -> PipelineError:
+    return PipelineError(
+        f"training diverged: {what} loss is {value} at epoch {epoch}, batch {batch} of {batches} (lr {lr:.3g}). "
+        "Lower train.lr, check the input patches, or turn train.amp off; the last good epoch's state is kept "
+        "for --resume")
+
+
+def evaluate(task: Task, model: nn.Module, data: PatchData, config: TrainConfig, *, epoch: int = 0,
+             amp: bool = False) -> dict[str, float]:
+    """Mean task metrics over ``data`` (eval mode, no augmentation, fixed batches every epoch)."""
+    model.eval()
+    batches = list(task.batches(data.labels_np, config.batch_size, epoch_rng(config.seed, 0, 2)))
+    if config.max_batches_per_epoch:
+        batches = batches[:config.max_batches_per_epoch]
+    totals: dict[str, float] = {}
+    count = 0
+    with torch.no_grad(), torch.autocast(data.device.type, enabled=amp):
+        for i, index in enumerate(batches, 1):
+            images, labels = data.batch(index)
+            loss, metrics = task.loss(model(images), task.targets(images, labels))
+            if not math.isfinite(metrics["loss"]):
+                raise _nonfinite("validation", epoch, i, len(batches), metrics["loss"], float("nan"))
+            for k, v in metrics.items():
+                totals[k] = totals.get(k, 0.0) + v * len(index)
+            count += len(index)
+    return _mean(totals, count)
+
+
+def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: TrainConfig, *,
+        state_path: str | Path, metrics_csv: str | Path | None = None, live_dir: str | Path | None = None,
+        resume: bool = False, progress: bool = True,
+        on_epoch_end: Callable[[dict], None] | None = None) -> FitResult:
+    """Train ``model`` (built by ``task.build``) on ``train``, validating on ``val`` every epoch.
+
+    ``state_path``: the training state, rewritten atomically after every epoch. ``resume``:
+    continue from it when it exists and was made with the same maths-relevant settings (a
+    fresh start, with a warning, otherwise). ``metrics_csv`` / ``live_dir``: per-epoch CSV /
+    dvclive folder. ``on_epoch_end`` is called with each epoch's row after its state is saved
+    (tests use it to interrupt).
+    Returns with the best epoch's weights loaded into ``model``. The caller seeds the model's
+    initialisation (``seed_everything(config.seed)`` before ``task.build``).
+    """
+    config.checked()
+    state_path = Path(state_path)
+    device = select_device(config.device)
+    amp = config.amp and device.type == "cuda"
+    if len(train) == 0 or len(val) == 0:
+        raise PipelineError(f"training needs patches in both splits; got {len(train)} train, {len(val)} val")
+    train, val = train.to(device), val.to(device)
+    model.to(device)
+    fingerprint = _fingerprint(task, config)
+
+    steps_per_epoch = len(_epoch_batches(task, train, config, 0))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config))
+    scaler = torch.amp.GradScaler(device.type, enabled=amp)
+
+    start_epoch, best_val, best_epoch, bad_epochs, history = 0, math.inf, 0, 0, []
+    best_state = _cpu_copy(model.state_dict())
+    stopped = False
+    if resume and state_path.is_file():
+        state = _load_state(state_path)
+        if state["fingerprint"] != json.loads(json.dumps(fingerprint)):
+            # Not this run any more: continuing would mix two settings' maths. Start afresh.
+            log.warning("%s was saved with other settings (%s, now %s): not resuming, training afresh",
+                        state_path, state["fingerprint"], fingerprint)
+            state = None
+    else:
+        state = None
+        if resume:
+            log.info("no training state at %s: starting afresh", state_path)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        _set_rng_states(state["rng"])
+        start_epoch, best_val, best_epoch = state["epoch"], state["best_val_loss"], state["best_epoch"]
+        bad_epochs, history, stopped = state["bad_epochs"], state["history"], state["stopped"]
+        best_state = state["best_model"]
+        log.info("resuming %s from epoch %d (%s)", task.name, start_epoch, state_path)
+
+    live = _Live(Path(live_dir) if live_dir else None, history)
+    bar = None
+    try:
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=config.epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
+                       desc=f"train {task.name}", unit="batch", dynamic_ncols=True)
+        epoch = start_epoch
+        while epoch < config.epochs and not stopped:
+            epoch += 1
+            started = time.perf_counter()
+            model.train()
+            batches = _epoch_batches(task, train, config, epoch - 1)
+            generator = epoch_generator(config.seed, epoch - 1)
+            totals: dict[str, float] = {}
+            count = 0
+            lr = optimizer.param_groups[0]["lr"]
+            for i, index in enumerate(batches, 1):
+                lr = optimizer.param_groups[0]["lr"]
+                images, labels = train.batch(index)
+                images, labels = task.augment(images, labels, generator)
+                with torch.autocast(device.type, enabled=amp):
+                    loss, metrics = task.loss(model(images), task.targets(images, labels))
+                if not math.isfinite(metrics["loss"]):
+                    raise _nonfinite("training", epoch, i, len(batches), metrics["loss"], lr)
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+                scheduler.step()
+                for k, v in metrics.items():
+                    totals[k] = totals.get(k, 0.0) + v * len(index)
+                count += len(index)
+                if bar is not None:
+                    bar.update()
+                    bar.set_postfix(epoch=epoch, loss=f"{metrics['loss']:.4f}", refresh=False)
+            train_metrics = _mean(totals, count)
+            val_metrics = evaluate(task, model, val, config, epoch=epoch, amp=amp)
+            row = {"epoch": epoch, "train_loss": train_metrics.pop("loss"), "val_loss": val_metrics.pop("loss")}
+            row.update({f"train_{k}": v for k, v in train_metrics.items()})
+            row.update({f"val_{k}": v for k, v in val_metrics.items()})
+            row.update({"seconds": round(time.perf_counter() - started, 3), "lr": lr})
+            history.append(row)
+            if row["val_loss"] < best_val:
+                best_val, best_epoch, bad_epochs = row["val_loss"], epoch, 0
+                best_state = _cpu_copy(model.state_dict())
+            else:
+                bad_epochs += 1
+            stopped = bool(config.early_stopping) and bad_epochs >= config.early_stopping
+            _save_state(state_path, fingerprint=fingerprint, model=model, optimizer=optimizer, scheduler=scheduler,
+                        scaler=scaler, epoch=epoch, best_val=best_val, best_epoch=best_epoch, bad_epochs=bad_epochs,
+                        history=history, best_state=best_state, stopped=stopped)
+            if metrics_csv is not None:
+                write_history_csv(metrics_csv, history)
+            live.log(row)
+            if bar is not None:
+                bar.set_postfix(epoch=epoch, train=f"{row['train_loss']:.4f}", val=f"{row['val_loss']:.4f}")
+            log.info("%s epoch %d: train %.5f val %.5f (%.1f s)", task.name, epoch, row["train_loss"],
+                     row["val_loss"], row["seconds"])
+            if stopped:
+                log.info("%s: early stop after epoch %d (best %d)", task.name, epoch, best_epoch)
+            if on_epoch_end is not None:
+                on_epoch_end(row)
+    finally:
+        if bar is not None:
+            bar.close()
+        live.close()
+    if metrics_csv is not None and (not history or not Path(metrics_csv).is_file()):
+        write_history_csv(metrics_csv, history)
+    model.load_state_dict(best_state)
+    return FitResult(best_epoch=best_epoch, best_val_loss=best_val, epochs_run=len(history), stopped_early=stopped,
+                     history=history, state_path=state_path, best_state=best_state)
+
+
+def _epoch_batches(task: Task, data: PatchData, config: TrainConfig, epoch: int) -> list[np.ndarray]:
+    batches = list(task.batches(data.labels_np, config.batch_size, epoch_rng(config.seed, epoch)))
+    if config.max_batches_per_epoch:
+        batches = batches[:config.max_batches_per_epoch]
+    return batches
+
+
+def _save_state(path: Path, *, fingerprint, model, optimizer, scheduler, scaler, epoch, best_val, best_epoch,
+                bad_epochs, history, best_state, stopped) -> None:
+    state = {
+        "format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": json.loads(json.dumps(fingerprint)),
+        "model": _cpu_copy(model.state_dict()), "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(), "rng": _rng_states(),
+        "epoch": epoch, "best_val_loss": best_val, "best_epoch": best_epoch, "bad_epochs": bad_epochs,
+        "history": history, "best_model": best_state, "stopped": stopped,
+    }
+    with atomic_file(path) as f:
+        torch.save(state, f)
