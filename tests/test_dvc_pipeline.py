@@ -118,3 +118,12 @@ def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
     assert (manifest.groupby("group")["split"].nunique() == 1).all()
     summary = json.loads((project / "reports" / "split" / "summary.json").read_text())
     assert all(s["positives"] > 0 and s["groups"] >= 3 for s in summary["splits"].values())
+
+
+def test_pretext_tasks_in_params_are_the_pretrain_stages(project: Path):
+    def stages() -> set[str]:
+        return {line.split()[0] for line in run(["dvc", "stage", "list"], project).splitlines() if line.strip()}
+
+    assert {"pretrain@colorization", "pretrain@edge", "pretrain@triplet"} <= stages()
+    _set_params(project, pretext={"tasks": ["edge"]})
+    assert {s for s in stages() if s.startswith("pretrain")} == {"pretrain@edge"}
