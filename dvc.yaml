@@ -153,3 +153,53 @@ stages:
         - metrics/pretext/${item}/plots/metrics:
             cache: false
             x: step
+
+  finetune:
+    matrix:
+      init: ${finetune.inits}
+      seed: ${finetune.seeds}
+    desc: Fine-tune the detector from the ${item.init} initialisation, seed ${item.seed}, at every label fraction
+    cmd: >-
+      python -m pipeline finetune --init ${item.init} --seed ${item.seed} --splits data/splits
+      --pretext models/pretext --out models/finetuned/${item.init}-${item.seed}
+      --curves metrics/finetuned/${item.init}-${item.seed} --resume
+    deps:
+      - data/splits
+      - models/pretext
+      - pipeline/finetune.py
+      - pipeline/training.py
+      - pipeline/models
+    params:
+      - train
+      - pretext.model
+      - finetune.label_fractions
+      - finetune.reg_weight
+      - finetune.train
+    outs:
+      - models/finetuned/${item.init}-${item.seed}
+    plots:
+      - metrics/finetuned/${item.init}-${item.seed}:
+          cache: false
+          x: epoch
+          y: val_loss
+
+  evaluate:
+    desc: Every fine-tuned model on the test split (the paper's tables, intervals over seeds); best init by val loss
+    cmd: >-
+      python -m pipeline evaluate --splits data/splits --models models/finetuned
+      --results metrics/results.json --predictions metrics/predictions.parquet
+    deps:
+      - data/splits
+      - models/finetuned
+      - pipeline/evaluate.py
+      - pipeline/metrics.py
+      - pipeline/models
+    params:
+      - finetune.inits
+      - finetune.seeds
+      - finetune.label_fractions
+    outs:
+      - metrics/predictions.parquet
+    metrics:
+      - metrics/results.json:
+          cache: false

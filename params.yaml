@@ -85,3 +85,10 @@ train:                   # the one training loop (pretext, fine-tuning)
   amp: true              # mixed precision, CUDA only
   threads: 0             # 0 = torch's default
   max_batches_per_epoch: 0   # 0 = all
+
+finetune:                # one finetune@<init>-<seed> stage per pair
+  inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt
+  seeds: [0, 1, 2]
+  label_fractions: [0.1, 1.0]    # nested subsets of the train split (label efficiency)
+  reg_weight: 1.0        # (x, y, r) L1 against the BCE
+  train: {}              # overrides of the train section for fine-tuning, e.g. {epochs: 15}

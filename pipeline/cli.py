@@ -113,6 +113,53 @@ def _pretrain(args: argparse.Namespace) -> None:
     print(result.summary())
 
 
+def _finetune(args: argparse.Namespace) -> None:
+    from pipeline.finetune import finetune, load_config
+
+    config, train, model = load_config(args.params)
+    runs = finetune(Path(args.splits), args.init, args.seed, Path(args.out), Path(args.curves), config, train, model,
+                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet)
+    for r in runs:
+        print(f"finetune {r.name}: {r.train_patches} train patches, best val loss {r.best_val_loss:.4f} at epoch "
+              f"{r.best_epoch} ({r.seconds:.0f} s)")
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    import json
+
+    from pipeline import evaluate as ev
+
+    if args.model:
+        from pipeline.patches import PatchesConfig
+        from pipeline.refine import RefineConfig
+
+        if not (args.images and args.labels):
+            raise PipelineError("evaluate --model needs --images and --labels")
+        scores = ev.evaluate_images(Path(args.model), Path(args.images), Path(args.labels),
+                                    stage_config(PatchesConfig, args.params, "patches"),
+                                    stage_config(RefineConfig, args.params, "refine"), fmt=args.format)
+        if args.json:
+            print(json.dumps(scores, indent=2, sort_keys=True))
+        else:
+            p = scores["protocol"]
+            print(f"evaluate {args.model} on {scores['frames']} frames: {p['test_patches']} patches "
+                  f"({p['balls']} balls, {p['random_negatives']} random + {p['hard_negatives']} hard negatives)")
+            print("  " + "  ".join(f"{k} {scores[k]:.4f}" if isinstance(scores[k], float) else f"{k} -"
+                                   for k in ev.REPORTED))
+            print(f"  F1 with hard negatives only: {scores['hard_negatives']['f1']:.4f}")
+        return
+    if not (args.splits and args.models and args.results and args.predictions):
+        raise PipelineError("evaluate needs --splits, --models, --results and --predictions (the study), "
+                            "or --model, --images and --labels (a labelled image set)")
+    from pipeline.finetune import load_config
+
+    finetune = load_config(args.params)[0]
+    runs = [(i, s, f) for i in finetune.inits for s in finetune.seeds for f in finetune.label_fractions]
+    result = ev.evaluate(Path(args.splits), Path(args.models), runs)
+    ev.write(result, Path(args.results), Path(args.predictions))
+    print(result.text())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -208,6 +255,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="override train.seed")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")
     p.set_defaults(run=_pretrain)
+
+    p = sub.add_parser("finetune", help="train the ball detector from one initialisation at every label fraction",
+                       description="Fine-tune the detector (BCE + x/y/r L1) on the train split from an "
+                                   "initialisation (random, or models/pretext/<init>.pt), early stopping on val; "
+                                   "one model and curve per finetune.label_fractions entry.")
+    p.add_argument("--init", required=True, help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
+    p.add_argument("--seed", required=True, type=int, help="seed of the run (weights, data order, label subsets)")
+    p.add_argument("--splits", required=True, help="folder written by split")
+    p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
+    p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt")
+    p.add_argument("--curves", required=True, help="folder for the per-epoch CSVs")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
+    p.set_defaults(run=_finetune)
+
+    p = sub.add_parser("evaluate", help="fine-tuned models on the test split, or one model on labelled images",
+                       description="Study mode (--splits, --models): every fine-tuned model on the val and test "
+                                   "splits, intervals over seeds, the best initialisation by val loss. Image-set "
+                                   "mode (--model, --images, --labels): one model on another team's labelled "
+                                   "frames, cut into patches as the pipeline does.")
+    p.add_argument("--splits", help="folder written by split")
+    p.add_argument("--models", help="folder of fine-tuned models (models/finetuned)")
+    p.add_argument("--results", help="results JSON (DVC metrics)")
+    p.add_argument("--predictions", help="per-patch predictions Parquet")
+    p.add_argument("--model", help="one checkpoint to evaluate on --images / --labels")
+    p.add_argument("--images", help="a folder of camera images")
+    p.add_argument("--labels", help="their labels: YOLO folder, COCO / CVAT / Label Studio file")
+    p.add_argument("--format", choices=["yolo", "coco", "cvat", "labelstudio"], help="check the labels' format")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.set_defaults(run=_evaluate)
     return parser
 
 

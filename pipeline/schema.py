@@ -105,6 +105,29 @@ PATCHES = pa.schema(
     ]
 )
 
+# Predictions of the fine-tuned models on the val and test patches: one row per model and patch.
+# The evaluate stage writes them; the report reads them (tables, curves, galleries).
+PREDICTIONS = pa.schema(
+    [
+        ("run", pa.string()),  # <init>-<seed>-<fraction>
+        ("init", pa.string()),
+        ("seed", pa.int32()),
+        ("fraction", pa.float32()),
+        ("patch_id", pa.string()),
+        ("split", pa.string()),  # val / test
+        ("condition", pa.string()),
+        ("kind", pa.string()),  # positive / random / hard
+        ("label", pa.int8()),
+        ("x", pa.float32()),  # true ball circle, fractions of the patch side (NaN: no ball)
+        ("y", pa.float32()),
+        ("r", pa.float32()),
+        ("prob", pa.float32()),  # predicted ball probability
+        ("px", pa.float32()),  # predicted circle
+        ("py", pa.float32()),
+        ("pr", pa.float32()),
+    ]
+)
+
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import synthetic_splits
 
-from pipeline import schema, store
 from pipeline.errors import InputError, ParamsError
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector
 from pipeline.pretext import TASKS
@@ -25,40 +25,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-def synthetic_splits(out: Path, n: int = 64, size: int = 32, seed: int = 0) -> Path:
-    """A split stage's folder: balls (a white disc with a dark spot on green) and no-balls (plain
-    green, some with a white line), dealt into train / val / test, with both classes in each."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size] + 0.5
-    rows = []
-    for i in range(n):
-        img = np.zeros((size, size, 3), np.float32) + np.array([40, 140, 50]) * rng.uniform(0.7, 1.3)
-        label = i % 2
-        x = y = r = np.nan
-        if label:
-            cx, cy, rr = *rng.uniform(10, 22, 2), rng.uniform(5, 9)
-            d2 = (xx - cx) ** 2 + (yy - cy) ** 2
-            img[d2 < rr ** 2] = 235
-            img[d2 < (rr / 3) ** 2] = 20
-            x, y, r = cx / size, cy / size, rr / size
-        elif i % 4 == 0:
-            col = int(rng.integers(4, size - 6))
-            img[:, col:col + 3] = 230
-        img += rng.normal(0, 6, img.shape)
-        rows.append({"patch_id": f"p{i:04d}", "frame_id": f"f{i // 4:04d}", "source": f"s{i % 3}", "camera": "upper",
-                     "condition": "indoor", "label": label, "kind": "positive" if label else "random",
-                     "x": x, "y": y, "r": r, "cut_by_border": False, "window_x": 0.0, "window_y": 0.0,
-                     "window_size": float(size), "origin": "pseudo", "size": size,
-                     "pixels": np.clip(img, 0, 255).astype(np.uint8).tobytes(),
-                     "split": ("train", "train", "train", "train", "val", "val", "test", "test")[(i // 2) % 8]})
-    df = pd.DataFrame(rows)
-    out.mkdir(parents=True, exist_ok=True)
-    store.write_table(out / "patches.parquet", df, schema.PATCHES)
-    df.assign(group=df["source"])[["patch_id", "frame_id", "group", "condition", "label", "split"]].to_csv(
-        out / "manifest.csv", index=False)
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,236 @@
+"""Stage ``evaluate``: every fine-tuned model on the test split, as in the paper's Tables 1 and 2.
+
+Per model: loss, accuracy, F1 / precision / recall of the ball class, mean circle IoU on ball
+patches, AP@0.5 and mAP over circle IoU 0.70:0.05:0.95 (``pipeline.metrics.summarize``), per
+condition, and F1 with hard negatives only (patch F1 depends on how negatives are sampled, so
+the protocol is reported with it). Per initialisation and label fraction: mean and 95% interval
+over seeds, and the paired difference from ``random`` (same seeds, same label subsets) with its
+interval, which says whether the difference is larger than the seed-to-seed spread. The best
+initialisation is chosen on the validation loss, never on test.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import torch
+
+from pipeline import metrics, schema, store
+from pipeline.errors import InputError
+from pipeline.models import BallDetector
+from pipeline.models.checkpoint import load_checkpoint, load_into_detector
+from pipeline.models.task import DetectionTask
+from pipeline.training import PatchData
+
+REPORTED = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
+# Two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom (95% intervals over seeds).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def interval(values: list[float]) -> dict:
+    """Mean and 95% t-interval of ``values`` (NaN interval for a single value)."""
+    v = np.array([x for x in values if x is not None and math.isfinite(x)], float)
+    if len(v) == 0:
+        return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 0}
+    mean = float(v.mean())
+    if len(v) < 2:
+        return {"mean": mean, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 1}
+    sd = float(v.std(ddof=1))
+    half = (_T975[len(v) - 2] if len(v) - 1 <= len(_T975) else 1.96) * sd / math.sqrt(len(v))
+    return {"mean": mean, "lo": mean - half, "hi": mean + half, "sd": sd, "n": int(len(v))}
+
+
+@torch.no_grad()
+def predict(detector: BallDetector, images: torch.Tensor, batch_size: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ball logits [N], predicted x, y, r [N, 3]) of raw RGB patches, on the CPU."""
+    detector.eval()
+    out = [detector(images[start:start + batch_size]) for start in range(0, len(images), batch_size)]
+    if not out:
+        return torch.zeros(0), torch.zeros(0, 3)
+    return torch.cat([o[0].float().cpu() for o in out]), torch.cat([o[1].float().cpu() for o in out])
+
+
+def patch_metrics(detector: BallDetector, data: PatchData, kinds: np.ndarray,
+                  reg_weight: float = 1.0) -> tuple[dict, dict]:
+    """(metrics of ``data`` incl. the training loss, predictions {prob, xyr}); also per
+    condition and on positives + hard negatives only (``hard_negatives``)."""
+    logits, xyr_t = predict(detector, data.images)
+    task = DetectionTask(reg_weight=reg_weight)
+    loss, _ = task.loss((logits, xyr_t), task.targets(logits, {"label": data.labels.cpu(), "xyr": data.xyr.cpu()}))
+    prob, xyr = torch.sigmoid(logits).numpy(), xyr_t.numpy()
+    label, true = data.labels_np, data.xyr.cpu().numpy()
+    result = {"loss": float(loss), **_summary(prob, xyr, label, true)}
+    result["per_condition"] = {c: _summary(prob[m], xyr[m], label[m], true[m])
+                               for c in sorted(set(data.conditions)) for m in [data.conditions == c]}
+    hard = (kinds == "positive") | (kinds == "hard")
+    result["hard_negatives"] = _summary(prob[hard], xyr[hard], label[hard], true[hard])
+    return result, {"prob": prob, "xyr": xyr}
+
+
+def _summary(prob, xyr, label, true) -> dict:
+    out = metrics.summarize(prob, xyr, label, true)
+    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in out.items()}
+
+
+@dataclass
+class EvaluateResult:
+    results: dict
+    predictions: pd.DataFrame
+
+    def text(self) -> str:
+        best = self.results["best"]
+        lines = [f"evaluate: {len(self.results['runs'])} models on {self.results['protocol']['test_patches']} test "
+                 f"patches; best initialisation by val loss: {best['init']} ({best['run']})"]
+        for fraction, inits in self.results["summary"].items():
+            for init, m in inits.items():
+                lines.append(f"  {fraction:>5} {init:<13} F1 {m['f1']['mean']:.3f}  "
+                             f"mAP70-95 {m['map_70_95']['mean']:.3f}  loss {m['loss']['mean']:.3f}  (n={m['f1']['n']})")
+        return "\n".join(lines)
+
+
+def evaluate(splits_dir: Path, models_dir: Path, runs: list[tuple[str, int, float]]) -> EvaluateResult:
+    """The fine-tuned models of ``runs`` (init, seed, fraction) from ``models_dir`` on the val
+    and test splits of ``splits_dir``. Only these: a folder may still hold models of
+    initialisations dropped from the params since."""
+    from pipeline.finetune import run_name
+    from pipeline.pretrain import load_splits
+
+    data = load_splits(splits_dir)
+    meta = pq.read_table(Path(splits_dir) / "patches.parquet", columns=["patch_id", "kind"]).to_pandas()
+    kind_of = dict(zip(meta["patch_id"], meta["kind"]))
+    parts = {s: data.split(s) for s in ("val", "test")}
+    kinds = {s: np.array([kind_of[p] for p in part.patch_ids]) for s, part in parts.items()}
+    if len(parts["test"]) == 0:
+        raise InputError(splits_dir, "the test split is empty")
+    checkpoints = [Path(models_dir) / f"{init}-{seed}" / f"{run_name(init, seed, f)}.pt" for init, seed, f in runs]
+    missing = [str(p) for p in checkpoints if not p.is_file()]
+    if missing:
+        raise InputError(models_dir, f"{len(missing)} fine-tuned models are missing, e.g. {missing[:2]}; run the "
+                                     "finetune stages (dvc repro)")
+    runs, frames = [], []
+    for path in checkpoints:
+        ckpt = load_checkpoint(path)
+        detector = BallDetector(ckpt.config)
+        load_into_detector(detector, ckpt)
+        extra = ckpt.extra or {}
+        init, seed, fraction = extra["init"]["init"], int(extra["seed"]), float(extra["label_fraction"])
+        run = {"run": path.stem, "init": init, "seed": seed, "fraction": fraction, "checkpoint": str(path),
+               "best_epoch": extra.get("best_epoch"), "train_patches": extra.get("train_patches")}
+        for split, part in parts.items():
+            scores, pred = patch_metrics(detector, part, kinds[split], extra.get("reg_weight", 1.0))
+            run[split] = scores
+            t = part.xyr.cpu().numpy()
+            frames.append(pd.DataFrame({
+                "run": path.stem, "init": init, "seed": seed, "fraction": fraction, "patch_id": part.patch_ids,
+                "split": split, "condition": part.conditions, "kind": kinds[split], "label": part.labels_np,
+                "x": t[:, 0], "y": t[:, 1], "r": t[:, 2], "prob": pred["prob"], "px": pred["xyr"][:, 0],
+                "py": pred["xyr"][:, 1], "pr": pred["xyr"][:, 2]}))
+        runs.append(run)
+    results = {"protocol": _protocol(parts["test"], kinds["test"]), "runs": runs, **_aggregate(runs)}
+    return EvaluateResult(results, pd.concat(frames, ignore_index=True))
+
+
+def _protocol(test: PatchData, kinds: np.ndarray) -> dict:
+    counts = {k: int((kinds == k).sum()) for k in ("positive", "random", "hard")}
+    negatives = counts["random"] + counts["hard"]
+    return {"test_patches": len(test), "balls": counts["positive"], "random_negatives": counts["random"],
+            "hard_negatives": counts["hard"], "negatives_per_ball": negatives / max(counts["positive"], 1),
+            "hard_share_of_negatives": counts["hard"] / max(negatives, 1),
+            "conditions": {c: int((test.conditions == c).sum()) for c in sorted(set(test.conditions))}}
+
+
+def _aggregate(runs: list[dict]) -> dict:
+    """Per fraction and initialisation: intervals over seeds; paired differences from random;
+    the best initialisation by mean validation loss at the largest fraction."""
+    summary: dict = {}
+    versus: dict = {}
+    fractions = sorted({r["fraction"] for r in runs})
+    for fraction in fractions:
+        mine = [r for r in runs if r["fraction"] == fraction]
+        inits = sorted({r["init"] for r in mine}, key=lambda i: (i != "random", i))
+        key = f"{fraction:g}"
+        summary[key] = {i: {m: interval([r["test"][m] for r in mine if r["init"] == i]) for m in REPORTED}
+                        for i in inits}
+        for i in inits:
+            summary[key][i]["hard_negatives_f1"] = interval(
+                [r["test"]["hard_negatives"]["f1"] for r in mine if r["init"] == i])
+        base = {r["seed"]: r for r in mine if r["init"] == "random"}
+        if base:
+            versus[key] = {}
+            for i in inits:
+                if i == "random":
+                    continue
+                pairs = [(r, base[r["seed"]]) for r in mine if r["init"] == i and r["seed"] in base]
+                versus[key][i] = {}
+                for m in REPORTED:
+                    d = interval([a["test"][m] - b["test"][m] for a, b in pairs])
+                    d["beyond_seed_spread"] = bool(d["n"] >= 2 and (d["lo"] > 0 or d["hi"] < 0))
+                    versus[key][i][m] = d
+    top = fractions[-1]
+    candidates = [r for r in runs if r["fraction"] == top]
+    by_init: dict[str, list[float]] = {}
+    for r in candidates:
+        by_init.setdefault(r["init"], []).append(r["val"]["loss"])
+    best_init = min(by_init, key=lambda i: (float(np.mean(by_init[i])), i))
+    best_run = min((r for r in candidates if r["init"] == best_init), key=lambda r: (r["val"]["loss"], r["seed"]))
+    best = {"init": best_init, "run": best_run["run"], "checkpoint": best_run["checkpoint"],
+            "val_loss": best_run["val"]["loss"], "mean_val_loss": float(np.mean(by_init[best_init])),
+            "chosen_by": f"lowest mean validation loss over seeds at label fraction {top:g}"}
+    return {"summary": summary, "vs_random": versus, "best": best}
+
+
+def write(result: EvaluateResult, results_json: Path, predictions: Path) -> None:
+    store.write_json(results_json, _finite(result.results))
+    store.write_table(predictions, result.predictions, schema.PREDICTIONS)
+
+
+def _finite(value):
+    """JSON without NaN (not valid JSON; DVC's metrics reader refuses it): NaN -> null."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def evaluate_images(model: Path, images: Path, labels: Path, patches_config, refine_config,
+                    fmt: str | None = None, work_dir: Path | None = None) -> dict:
+    """A model on another team's labelled frames, cut into patches exactly as the pipeline does
+    (extract -> import the labels as the refined set -> patches): the same metrics as the study."""
+    import tempfile
+
+    from pipeline import annotations
+    from pipeline.extract import ExtractConfig, extract
+    from pipeline.patches import cut_patches, read_patches
+    from pipeline.refine import import_labels
+
+    if fmt is not None and annotations.detect(labels) != fmt:
+        raise InputError(labels, f"holds {annotations.detect(labels)} annotations, not {fmt}")
+    ckpt = load_checkpoint(model)
+    detector = BallDetector(ckpt.config)
+    load_into_detector(detector, ckpt)
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
+        tmp = Path(tmp)
+        extract([Path(images)], tmp / "frames", ExtractConfig(), progress=False)
+        imported = import_labels(tmp / "frames", pd.DataFrame(columns=schema.LABELS.names), Path(labels), refine_config)
+        store.write_table(tmp / "labels.parquet", imported.labels, schema.LABELS)
+        origins = dict.fromkeys(imported.frames["frame_id"], "refined")
+        config = patches_config if patches_config.size == ckpt.config.patch_size else \
+            type(patches_config)(**{**patches_config.__dict__, "size": ckpt.config.patch_size})
+        cut_patches(tmp / "frames", tmp / "labels.parquet", tmp / "patches", config, progress=False,
+                    frame_origins=origins)
+        table = read_patches(tmp / "patches")
+    data = PatchData.from_table(table)
+    scores, _ = patch_metrics(detector, data, table["kind"].to_numpy(), (ckpt.extra or {}).get("reg_weight", 1.0))
+    kinds = table["kind"].to_numpy()
+    return _finite({"model": str(model), "images": str(images), "labels": str(labels),
+                    "frames": int(len(imported.frames)), "protocol": _protocol(data, kinds), **scores})

@@ -1,0 +1,142 @@
+"""Stage ``finetune@<init>-<seed>``: the ball detector trained on the labelled train split from
+one initialisation, for every labelled fraction of ``finetune.label_fractions``.
+
+Every initialisation gets the same detector, loss, training loop and budget; only the weights it
+starts from differ: ``random`` (the run's seed), or the feature extractor (and heads, where a
+checkpoint has them) of ``models/pretext/<init>.pt``: a pretext task or MAML. Label efficiency:
+each fraction trains on a nested, class-stratified subset of the train split (the subset for
+0.1 lies inside the one for 0.25), drawn from the run's seed and the same for every
+initialisation, so initialisations are compared on identical data. Validation always uses
+the whole val split.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError, ParamsError
+from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
+from pipeline.models.checkpoint import load_checkpoint, load_into_detector
+from pipeline.models.task import DetectionTask
+from pipeline.params import build, load_section
+from pipeline.pretrain import PretextParams, load_splits
+from pipeline.training import PatchData, TrainConfig, fit, seed_everything, select_device
+
+RANDOM = "random"
+
+
+@dataclass
+class FinetuneConfig:
+    """``finetune`` section of params.yaml (``train`` holds overrides of the ``train`` section)."""
+
+    inits: list[str] = field(default_factory=lambda: [RANDOM, "colorization", "edge", "triplet", "maml"])
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    label_fractions: list[float] = field(default_factory=lambda: [1.0])
+    reg_weight: float = 1.0  # weight of the (x, y, r) L1 term against the BCE
+    train: dict = field(default_factory=dict)
+
+    def validate(self) -> list[str]:
+        problems = []
+        if not self.inits or len(set(self.inits)) != len(self.inits):
+            problems.append(f"inits: need distinct names, got {self.inits}")
+        if not self.seeds:
+            problems.append("seeds: need at least one seed")
+        bad = [f for f in self.label_fractions if not 0 < f <= 1]
+        if bad or not self.label_fractions:
+            problems.append(f"label_fractions: each must be in (0, 1], got {self.label_fractions}")
+        if self.reg_weight < 0:
+            problems.append(f"reg_weight: must be >= 0, got {self.reg_weight}")
+        return problems
+
+
+def run_name(init: str, seed: int, fraction: float) -> str:
+    """``<init>-<seed>-<fraction>``: the file stem of one fine-tuned model and its curves."""
+    return f"{init}-{seed}-{fraction:g}"
+
+
+def load_config(params_path: str | Path) -> tuple[FinetuneConfig, TrainConfig, ModelConfig]:
+    finetune = build(FinetuneConfig, load_section(params_path, "finetune"), "finetune")
+    train = build(TrainConfig, {**load_section(params_path, "train"), **finetune.train}, "train")
+    pretext = build(PretextParams, load_section(params_path, "pretext"), "pretext")
+    try:
+        model = ModelConfig(**pretext.model)
+    except (TypeError, ValueError) as e:
+        raise ParamsError(f"pretext.model: {e}") from None
+    return finetune, train, model
+
+
+def nested_subsets(labels: np.ndarray, fractions: list[float], seed: int) -> dict[float, np.ndarray]:
+    """Index sets of the train split per fraction: per class a seeded order, of which each
+    fraction takes the first ceil(fraction x n), so smaller sets lie inside larger ones."""
+    rng = np.random.default_rng([seed, 7919])
+    orders = [rng.permutation(np.flatnonzero(labels == c)) for c in np.unique(labels)]
+    return {f: np.sort(np.concatenate([o[:max(1, math.ceil(f * len(o)))] for o in orders])) for f in fractions}
+
+
+def initial_detector(init: str, seed: int, model_config: ModelConfig, pretext_dir: Path) -> tuple[BallDetector, dict]:
+    """The detector to fine-tune and what it started from (for the checkpoint and the report)."""
+    seed_everything(seed)
+    if init == RANDOM:
+        return BallDetector(model_config), {"init": RANDOM}
+    path = Path(pretext_dir) / f"{init}.pt"
+    if not path.is_file():
+        raise InputError(path, f"no checkpoint for initialisation {init!r}: run its stage (pretrain@{init} or "
+                               "maml) first, or drop it from finetune.inits")
+    checkpoint = load_checkpoint(path)
+    detector = BallDetector(checkpoint.config)
+    report = load_into_detector(detector, checkpoint)
+    if not any(k.startswith("extractor.") for k in report.transferred):
+        raise InputError(path, f"its feature extractor does not fit the detector: {report.summary()}")
+    return detector, {"init": init, "checkpoint": str(path), "kind": checkpoint.kind,
+                      "transferred": len(report.transferred), "not_transferred": len(report.missing)}
+
+
+@dataclass
+class FinetuneRun:
+    name: str
+    fraction: float
+    train_patches: int
+    best_epoch: int
+    best_val_loss: float
+    seconds: float
+
+
+def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
+             train_config: TrainConfig, model_config: ModelConfig, pretext_dir: Path = Path("models/pretext"),
+             resume: bool = False, progress: bool = True, data: PatchData | None = None) -> list[FinetuneRun]:
+    """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
+    ``curves_dir/<run>.csv`` per fraction (``run_name``)."""
+    data = data if data is not None else load_splits(splits_dir)
+    if data.size != model_config.patch_size:
+        model_config = ModelConfig(**{**model_config.to_dict(), "patch_size": data.size})
+    device = select_device(train_config.device)
+    train, val = data.split("train"), data.split("val").to(device)
+    for name, part in (("train", train), ("val", val)):
+        if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
+            raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
+    task = DetectionTask(reg_weight=config.reg_weight)
+    train_config = TrainConfig(**{**asdict(train_config), "seed": seed})
+    runs = []
+    for fraction, index in nested_subsets(train.labels_np, config.label_fractions, seed).items():
+        started = time.perf_counter()
+        name = run_name(init, seed, fraction)
+        detector, origin = initial_detector(init, seed, model_config, pretext_dir)
+        subset = train.subset(index).to(device)
+        result = fit(task, detector, subset, val, train_config, state_path=Path(out_dir) / f".{name}.state.pt",
+                     metrics_csv=Path(curves_dir) / f"{name}.csv", resume=resume, progress=progress)
+        extractor_state, heads_state = split_state(detector)
+        best = {k: v for k, v in result.best_metrics.items() if k not in ("epoch", "seconds", "lr")}
+        save_checkpoint(Path(out_dir) / f"{name}.pt", kind="detector", extractor_state=extractor_state,
+                        heads_state=heads_state, config=detector.config, metrics=best,
+                        extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": len(index),
+                               "reg_weight": config.reg_weight, "train": asdict(train_config),
+                               "best_epoch": result.best_epoch, "epochs_run": result.epochs_run})
+        result.state_path.unlink(missing_ok=True)
+        runs.append(FinetuneRun(name, fraction, len(index), result.best_epoch, result.best_val_loss,
+                                time.perf_counter() - started))
+    return runs
