@@ -15,7 +15,7 @@ import hashlib
 import math
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
@@ -141,17 +141,17 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
     skipped = [str(w.message) for w in caught if issubclass(w.category, SkippedShapes)]
     if not images:
         raise InputError(refined_path, "the refined set holds no images")
-    by_key = {frame_key(m): m for m in index.to_dict("records")}
+    find = _frame_finder(index)
     class_map = {k.lower(): v for k, v in config.class_map.items()}
     version = _content_hash(refined_path)
     rows: list[dict] = []
     reviewed: dict[str, str] = {}
     for i, image in enumerate(images):
-        meta = by_key.get(image.stem)
+        meta = find(image.name)
         where = f"image #{i} {image.name!r}"
         if meta is None:
             raise InputError(refined_path, f"{where} is not in the frames store {frames_dir} (frames are matched by "
-                                           "file name without extension)")
+                                           "their path or file name without extension)")
         if meta["frame_id"] in reviewed:
             raise InputError(refined_path, f"{where} and {reviewed[meta['frame_id']]!r} are the same frame "
                                            f"{meta['frame_id']}: duplicate image names")
@@ -183,6 +183,30 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
                    "frames_in_store": len(index), "frames_reviewed": len(reviewed),
                    "frames_unreviewed": int(len(unreviewed)), "keep_unreviewed": config.keep_unreviewed})
     return ImportResult(labels, frames, totals, per_frame, skipped)
+
+
+def _frame_finder(index: pd.DataFrame):
+    """image name in an export -> the frame's metadata, or None. Exports name images by file
+    name, by a path inside the dataset (``Train/img0.jpg``) or with a folder prefix of their own
+    (``images/...``): the longest trailing part of the name's path (without extension) that
+    identifies exactly one frame wins, so ``Train/img0`` and ``Test/img0`` stay apart."""
+    by_tail: dict[str, dict | None] = {}
+    for meta in index.to_dict("records"):
+        name = meta.get("original_name")
+        parts = PurePosixPath(name).with_suffix("").parts if isinstance(name, str) and name else (frame_key(meta),)
+        for k in range(len(parts)):
+            tail = "/".join(parts[k:])
+            by_tail[tail] = None if tail in by_tail else meta  # None: more than one frame has this tail
+
+    def find(image_name: str) -> dict | None:
+        parts = PurePosixPath(image_name.replace("\\", "/")).with_suffix("").parts
+        for k in range(len(parts)):
+            meta = by_tail.get("/".join(parts[k:]))
+            if meta is not None:
+                return meta
+        return None
+
+    return find
 
 
 def _refined_row(frame_id: str, cls: str, box: Box, width: int, height: int, version: str, path: Path,

@@ -215,3 +215,31 @@ def test_cli_refuses_a_bad_refined_set_and_keeps_the_previous_outputs(frames, tm
     assert main([*args, "--refined", str(bad)]) == 1
     assert "unknown.png' is not in the frames store" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in (tmp_path / "labels").iterdir()} == before
+
+
+FORMATS = SHARED / "data" / "formats"
+
+
+@pytest.mark.skipif(not (FORMATS / "cvat").is_dir(), reason="../shared/data/formats (real exports) is not here")
+@pytest.mark.parametrize(("export", "images", "boxes", "class_map"), [
+    # 12 street images, 125 boxes; their classes mapped through the params table.
+    ("cvat/sivadhanya_street", 12, 71 + 29, {"car": "robot", "person": "ball", "building": "ignore", "road": "ignore",
+                                         "roof": "ignore"}),
+    # Datumaro's CVAT export of a project: subsets Train/Test/Validation with the same file names.
+    ("cvat/datumaro_export_project", 3, 3, {"label1": "ball"}),
+])
+def test_real_cvat_exports_import_through_the_frames_store(tmp_path, export, images, boxes, class_map):
+    import warnings
+
+    from pipeline import annotations
+
+    root = FORMATS / export
+    extract([root / "images"], tmp_path / "frames", ExtractConfig(), progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shapes = annotations.read(root)
+    kept = sum(1 for im in shapes for b in im.boxes if class_map[b.label.lower()] != "ignore")
+    result = import_labels(tmp_path / "frames", pd.DataFrame(columns=schema.LABELS.names), root,
+                           RefineConfig(class_map=class_map))
+    assert result.audit["frames_reviewed"] == images
+    assert len(result.labels) == kept == boxes
