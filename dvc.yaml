@@ -154,6 +154,31 @@ stages:
             cache: false
             x: step
 
+  maml:
+    desc: MAML over deployment conditions (second order) -> the maml initialisation, in the pretext checkpoint format
+    cmd: >-
+      python -m pipeline maml --splits data/splits --out models/pretext/maml.pt --metrics reports/maml/curves.csv
+      --figure reports/maml/curves.png --report reports/maml/summary.json --resume
+    deps:
+      - data/splits
+      - pipeline/maml.py
+      - pipeline/models
+      - pipeline/training.py
+      - pipeline/pretrain.py
+    params:
+      - maml
+    outs:
+      - models/pretext/maml.pt
+      - reports/maml/curves.png
+    plots:
+      - reports/maml/curves.csv:
+          x: iteration
+          y: post_query_loss
+          cache: false
+    metrics:
+      - reports/maml/summary.json:
+          cache: false
+
   finetune:
     matrix:
       init: ${finetune.inits}
@@ -203,3 +228,75 @@ stages:
     metrics:
       - metrics/results.json:
           cache: false
+
+  report:
+    desc: The study report - the paper's tables beside ours, plots, audit, galleries (reports/index.html)
+    cmd: >-
+      python -m pipeline report --results metrics/results.json --predictions metrics/predictions.parquet
+      --splits data/splits --curves metrics/finetuned --pretext metrics/pretext --audit reports/refine/audit.json
+      --quality reports/prelabel/quality.json --split-summary reports/split/summary.json
+      --markdown metrics/results.md --plots metrics/plots --html reports/index.html
+    deps:
+      - metrics/results.json
+      - metrics/predictions.parquet
+      - data/splits
+      - metrics/finetuned
+      - metrics/pretext
+      - reports/refine/audit.json
+      - reports/prelabel/quality.json
+      - reports/split/summary.json
+      - pipeline/report.py
+      - pipeline/plots.py
+    outs:
+      - metrics/results.md:
+          cache: false
+      - metrics/plots:
+          cache: false
+      - reports/index.html
+      - reports/figures
+
+plots:
+  - val_loss_by_init:
+      template: linear
+      title: Validation loss of the fine-tuned detector, mean over seeds (largest label fraction)
+      x: epoch
+      y:
+        metrics/plots/val_loss/random.csv: val_loss
+        metrics/plots/val_loss/colorization.csv: val_loss
+        metrics/plots/val_loss/edge.csv: val_loss
+        metrics/plots/val_loss/triplet.csv: val_loss
+        metrics/plots/val_loss/maml.csv: val_loss
+  - label_efficiency_f1:
+      template: linear
+      title: Test F1 against the labelled fraction of the train split
+      x: fraction
+      y:
+        metrics/plots/label_efficiency/random.csv: f1
+        metrics/plots/label_efficiency/colorization.csv: f1
+        metrics/plots/label_efficiency/edge.csv: f1
+        metrics/plots/label_efficiency/triplet.csv: f1
+        metrics/plots/label_efficiency/maml.csv: f1
+  - label_efficiency_map:
+      template: linear
+      title: Test mAP@0.70-0.95 against the labelled fraction
+      x: fraction
+      y:
+        metrics/plots/label_efficiency/random.csv: map_70_95
+        metrics/plots/label_efficiency/colorization.csv: map_70_95
+        metrics/plots/label_efficiency/edge.csv: map_70_95
+        metrics/plots/label_efficiency/triplet.csv: map_70_95
+        metrics/plots/label_efficiency/maml.csv: map_70_95
+  - precision_recall:
+      template: simple
+      title: Precision-recall on the test patches (seeds pooled)
+      x: recall
+      y:
+        metrics/plots/pr/random.csv: precision
+        metrics/plots/pr/colorization.csv: precision
+        metrics/plots/pr/edge.csv: precision
+        metrics/plots/pr/triplet.csv: precision
+        metrics/plots/pr/maml.csv: precision
+  - reports/figures/val_loss.png
+  - reports/figures/label_efficiency.png
+  - reports/figures/pr.png
+  - reports/figures/per_condition.png

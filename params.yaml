@@ -86,6 +86,33 @@ train:                   # the one training loop (pretext, fine-tuning)
   threads: 0             # 0 = torch's default
   max_batches_per_epoch: 0   # 0 = all
 
+maml:                    # meta-learning over deployment conditions -> models/pretext/maml.pt
+  init: random           # or a checkpoint, e.g. models/pretext/edge.pt (then add it to the stage's deps)
+  model: {}              # ModelConfig overrides for init random (norm group; batch = transductive batch statistics)
+  conditions: auto       # auto: the condition metadata, else k-means on frame colour statistics; metadata / kmeans
+  n_conditions: 4        # k of the k-means fallback
+  holdout: [dusk]        # left out of meta-training: `adapt --condition dusk` shows adaptation to a new condition
+  meta_iterations: 50
+  meta_batch: 3
+  support: 16
+  query: 32
+  ball_fraction: 0.5     # support sets (and adapt shots): half balls where possible
+  query_ball_fraction: null   # query sets: the condition's own share of balls
+  inner_steps: 1         # K
+  adapt_steps: 5         # default steps of `adapt` from this initialisation
+  inner_lr: 0.02
+  inner_layers: all      # or heads (ANIL)
+  first_order: false
+  outer_lr: 0.001
+  grad_clip: 10.0
+  reg_weight: 1.0
+  val_every: 10
+  val_episodes: 2
+  checkpoint_every: 10
+  seed: 0
+  device: auto
+  threads: 1
+
 finetune:                # one finetune@<init>-<seed> stage per pair
   inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt
   seeds: [0, 1, 2]

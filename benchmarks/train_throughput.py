@@ -6,11 +6,21 @@ contiguous, BatchNorm, default threads, input normalised by a separate op).
     python benchmarks/train_throughput.py                     # CPU (+ CUDA when present), ~2-3 min
     python benchmarks/train_throughput.py --sizes 256 --steps 5 --models detector
     python benchmarks/train_throughput.py --device cuda --sizes 512 1024 4096
+    python benchmarks/train_throughput.py --maml              # only the MAML section (~1 min on CPU)
 
 Both sides run the identical data path (index into the same uint8 tensor, the task's targets and
 loss), so the ratio measures the model's layers and layout. Every number is the median of
 ``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps, alternating ours /
 reference so that a noisy machine slows both alike.
+
+The MAML section (part of the default run; ``--maml`` runs it alone) times meta-iterations of
+``pipeline.maml.meta_train`` itself with the stage's default sizes (4 tasks per meta-batch,
+support 16 + query 32, the full detector), second- and first-order, ``--maml-steps`` inner
+steps. Each configuration runs in a fresh subprocess, which reports meta-iterations/s (median
+over the iterations after the first) and peak memory: on CUDA ``torch.cuda.max_memory_allocated``
+(tensors only); on the CPU the growth of the process's peak resident set (``ru_maxrss``) from
+just before the first meta-iteration to the end - coarse (allocator caching and page
+granularity included) but honest: tracemalloc cannot see torch's C++ allocations.
 """
 
 from __future__ import annotations
@@ -214,7 +224,76 @@ def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: i
               f"(min {min(ratios):.2f}x)")
 
 
+# ---------------------------------------------------------------------------------------------
+# MAML: meta-iterations/s and memory, second- vs first-order
+
+
+def maml_child(order: str, device: str, steps: int, iterations: int, threads: int) -> dict:
+    """One configuration, run in a fresh process (so its memory peak is its own)."""
+    import json
+    import resource
+
+    from pipeline.maml import MamlParams, meta_train
+    from pipeline.models import BallDetector
+
+    params = MamlParams(meta_iterations=iterations, inner_steps=steps, first_order=order == "first", val_every=0,
+                        device=device, threads=threads)
+    torch.set_num_threads(threads or torch.get_num_threads())
+    data = synthetic_data(2048, 32, torch.device("cpu"))
+    tasks = {f"c{i}": data.subset(np.arange(i, len(data), 4)) for i in range(4)}
+    torch.manual_seed(0)
+    model = BallDetector()
+    dev = torch.device(device)
+    model.to(dev)
+    # One plain forward/backward first, so that loading kernels and libraries is not counted as the meta-graph's.
+    images, labels = tasks["c0"].to(dev).batch(np.arange(16))
+    task = DetectionTask()
+    task.loss(model(images), task.targets(images, labels))[0].backward()
+    model.zero_grad(set_to_none=True)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    result = meta_train(model, tasks, {}, params)
+    seconds = [row["seconds"] for row in result.history[1:]]
+    out = {"order": order, "device": device, "steps": steps, "threads": torch.get_num_threads(),
+           "it_per_s": 1 / statistics.median(seconds),
+           "rss_growth_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024}
+    if dev.type == "cuda":
+        out["cuda_peak_mb"] = (torch.cuda.max_memory_allocated() - base) / 2**20
+    print(json.dumps(out))
+    return out
+
+
+def run_maml(devices, steps_list, iterations: int, threads: int) -> None:
+    import json
+    import subprocess
+
+    print(f"\n== MAML meta-iterations (meta_batch 4, support 16 + query 32, full detector, {iterations} iterations "
+          f"per run, fresh process each)")
+    print(f"{'device':<8}{'K':>3}{'order':>8}{'threads':>8}{'it/s':>8}{'peak memory':>30}")
+    for device in devices:
+        for steps in steps_list:
+            for order in ("second", "first"):
+                cmd = [sys.executable, __file__, "--maml-child", order, device.type, str(steps), str(iterations),
+                       str(threads)]
+                done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+                if done.returncode:
+                    print(f"{device.type:<8}{steps:>3}{order:>8}  failed: {done.stderr.strip().splitlines()[-1:]}")
+                    continue
+                r = json.loads(done.stdout.strip().splitlines()[-1])
+                memory = (f"{r['cuda_peak_mb']:.0f} MiB CUDA (max allocated)" if "cuda_peak_mb" in r
+                          else f"+{r['rss_growth_mb']:.0f} MiB peak RSS")
+                print(f"{device.type:<8}{steps:>3}{order:>8}{r['threads']:>8}{r['it_per_s']:>8.2f}{memory:>30}",
+                      flush=True)
+
+
 def main(argv=None) -> None:
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--maml-child":
+        order, device, steps, iterations, threads = sys.argv[2:7]
+        maml_child(order, device, int(steps), int(iterations), int(threads))
+        return
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
     p.add_argument("--sizes", nargs="+", type=int, default=[64, 128, 256, 512])
@@ -224,12 +303,19 @@ def main(argv=None) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                    help="auto: the CPU, then CUDA when present")
     p.add_argument("--no-reference", action="store_true")
+    p.add_argument("--maml", action="store_true", help="only the MAML section (the default run includes it)")
+    p.add_argument("--maml-steps", nargs="+", type=int, default=[1, 3], help="inner steps K (default %(default)s)")
+    p.add_argument("--maml-iterations", type=int, default=8, help="meta-iterations per run (default %(default)s)")
+    p.add_argument("--maml-threads", type=int, default=1,
+                   help="torch CPU threads of the MAML runs, as the stage's maml.threads (default %(default)s)")
     args = p.parse_args(argv)
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     if args.device != "auto":
         devices = [torch.device(args.device)]
-    for device in devices:
-        run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference)
+    if not args.maml:
+        for device in devices:
+            run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference)
+    run_maml(devices, args.maml_steps, args.maml_iterations, args.maml_threads)
 
 
 if __name__ == "__main__":

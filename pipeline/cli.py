@@ -160,6 +160,36 @@ def _evaluate(args: argparse.Namespace) -> None:
     print(result.text())
 
 
+def _maml(args: argparse.Namespace) -> None:
+    from pipeline.maml import load_config, maml_stage
+
+    params = load_config(args.params, {"meta_iterations": args.iterations, "seed": args.seed,
+                                       "device": args.device, "init": args.init})
+    result = maml_stage(Path(args.splits), Path(args.out), Path(args.metrics), Path(args.figure), params,
+                        report_json=Path(args.report) if args.report else None, resume=args.resume,
+                        progress=not args.quiet, live_dir=Path(args.live) if args.live else None)
+    print(result.summary())
+
+
+def _adapt(args: argparse.Namespace) -> None:
+    import json
+
+    from pipeline.maml import adapt
+
+    result = adapt(Path(args.init), Path(args.splits), Path(args.out), condition=args.condition, shots=args.shots,
+                   steps=args.steps, lr=args.lr, seed=args.seed, device=args.device)
+    print(json.dumps(result.to_dict(), indent=2) if args.json else result.summary())
+
+
+def _report(args: argparse.Namespace) -> None:
+    from pipeline.report import write_report
+
+    result = write_report(Path(args.results), Path(args.predictions), Path(args.splits), Path(args.curves),
+                          Path(args.audit), Path(args.quality), Path(args.split_summary), Path(args.markdown),
+                          Path(args.plots), Path(args.html), pretext_dir=Path(args.pretext) if args.pretext else None)
+    print(result.text())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -256,6 +286,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")
     p.set_defaults(run=_pretrain)
 
+    p = sub.add_parser("maml", help="MAML meta-training over deployment conditions (initialisation for fine-tuning)",
+                       description="Meta-learn the detector's initialisation over conditions (metadata or colour "
+                                   "clusters); writes the checkpoint, curves CSV, figure and report.")
+    p.add_argument("--splits", required=True, help="folder written by split (patches.parquet + manifest.csv)")
+    p.add_argument("--out", required=True, help="checkpoint file, e.g. models/pretext/maml.pt")
+    p.add_argument("--metrics", required=True, help="per-iteration curves CSV")
+    p.add_argument("--figure", required=True, help="PNG of the curves")
+    p.add_argument("--report", metavar="JSON", help="summary: tasks and their sizes, final losses")
+    p.add_argument("--live", metavar="DIR", help="dvclive folder")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
+    p.add_argument("--iterations", type=int, help="override maml.meta_iterations")
+    p.add_argument("--init", help="override maml.init (random or a checkpoint)")
+    p.add_argument("--seed", type=int, help="override maml.seed")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override maml.device")
+    p.set_defaults(run=_maml)
+
+    p = sub.add_parser("adapt", help="few-shot adaptation of an initialisation to one condition",
+                       description="A few gradient steps on N labelled patches of one condition; prints loss and "
+                                   "F1 on a held-out part of it before and after; writes the adapted detector.")
+    p.add_argument("--init", required=True, help="checkpoint (maml.pt, a pretext or detector checkpoint)")
+    p.add_argument("--splits", "--labels", dest="splits", required=True,
+                   help="split folder (with --condition) or any patches folder (all one condition)")
+    p.add_argument("--condition", help="condition to adapt to (needed when the folder holds several)")
+    p.add_argument("--shots", type=int, default=16, help="labelled patches, half balls where possible (default 16)")
+    p.add_argument("--steps", type=int, help="gradient steps (default: the checkpoint's adapt_steps, else 5)")
+    p.add_argument("--lr", type=float, help="SGD step (default: the checkpoint's inner_lr, else 0.05)")
+    p.add_argument("--out", required=True, help="adapted checkpoint (kind adapted)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(run=_adapt)
+
     p = sub.add_parser("finetune", help="train the ball detector from one initialisation at every label fraction",
                        description="Fine-tune the detector (BCE + x/y/r L1) on the train split from an "
                                    "initialisation (random, or models/pretext/<init>.pt), early stopping on val; "
@@ -284,6 +346,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["yolo", "coco", "cvat", "labelstudio"], help="check the labels' format")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(run=_evaluate)
+
+    p = sub.add_parser("report", help="the study report: results.md, plots, reports/index.html",
+                       description="The paper's tables beside ours, label efficiency, per-condition results, "
+                                   "curves, precision-recall, the pseudo-label audit and galleries of the best "
+                                   "model's worst errors, as Markdown, PNG + CSV plots and one static HTML page.")
+    p.add_argument("--results", required=True, help="metrics/results.json from evaluate")
+    p.add_argument("--predictions", required=True, help="predictions Parquet from evaluate")
+    p.add_argument("--splits", required=True, help="folder written by split (patch pixels for the galleries)")
+    p.add_argument("--curves", required=True, help="folder of the fine-tuning curves (metrics/finetuned)")
+    p.add_argument("--pretext", help="folder of the pretext curves (metrics/pretext)")
+    p.add_argument("--audit", required=True, help="refinement audit JSON")
+    p.add_argument("--quality", required=True, help="pseudo-label quality JSON")
+    p.add_argument("--split-summary", required=True, help="split summary JSON")
+    p.add_argument("--markdown", required=True, help="Markdown tables (metrics/results.md)")
+    p.add_argument("--plots", required=True, help="folder of plot data for dvc plots (metrics/plots)")
+    p.add_argument("--html", required=True, help="the HTML report (reports/index.html); figures beside it")
+    p.set_defaults(run=_report)
     return parser
 
 

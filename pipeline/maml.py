@@ -1,0 +1,855 @@
+"""Stage ``maml`` and command ``adapt``: MAML over deployment conditions, and few-shot adaptation.
+
+Tasks are deployment conditions. The ``condition`` column of the patches (the simulator's
+environment, a log's scenario) gives them when every patch carries one and there are at least
+two; otherwise frames are clustered by colour: per frame the mean and standard deviation of
+L*, a*, b* over the pixels of its patches (OpenCV's float Lab), standardised, then seeded
+k-means (numpy, k-means++ starts, best of several) into ``n_conditions`` tasks named
+``cluster_0..`` in order of mean lightness. Every patch of a frame joins its frame's task.
+
+Meta-training (Finn et al. 2017). Per meta-iteration ``meta_batch`` tasks (without replacement
+where there are enough); per task a support and a disjoint query set drawn from its train-split
+patches: the support ``ball_fraction`` balls where the task has enough of them (as adapt's
+shots are), the query by default a plain random draw (``query_ball_fraction: null``), so the
+objective is the loss at the condition's own share of balls (~10 % in the demo) - a balanced
+query would teach an initialisation whose adapted prior is off by that much. From the
+shared initialisation θ, ``inner_steps`` plain SGD steps (``inner_lr``) on the detector loss
+(BCE + L1 on x, y, r: :class:`pipeline.models.DetectionTask`) of the support set give θ'_t;
+the outer loss is the query loss at θ'_t averaged over the tasks, minimised over θ by Adam
+(``outer_lr``). The inner steps run through ``torch.func.functional_call`` on a dict of
+tensors and ``torch.autograd.grad(create_graph=not first_order)``: second-order MAML by
+default (the meta-gradient includes the Hessian-vector terms of the inner steps), first-order
+MAML (FOMAML: the inner gradients treated as constants) with ``first_order: true``.
+``inner_layers: heads`` adapts only the classifier and regressor in the inner loop (ANIL,
+Raghu et al. 2020); the outer step still updates everything.
+
+Normalisation. The detector defaults to GroupNorm, which keeps no running statistics: a
+support set of 16 patches, a query set and a deployed robot all normalise alike, and the
+functional inner loop has no buffers to carry. When the model config says ``norm: batch``,
+every forward of meta-training and adaptation (support, query, and adapt's evaluation) runs in
+training mode, i.e. with the statistics of the batch at hand - transductive, as in the
+original MAML; the running averages BatchNorm keeps are updated but never used here.
+
+Validation is a fixed protocol: ``val_episodes`` support/query draws per val-split task, made
+once from the seed; every ``val_every`` iterations the pre- and post-adaptation query loss on
+them. The initialisation kept is the one with the lowest post-adaptation validation loss (the
+last one when there is no validation task). Iteration ``i`` draws its tasks and episodes from
+a generator seeded with (seed, i), so a run resumed from its state (written atomically every
+``checkpoint_every`` iterations) continues exactly as an uninterrupted one; on the CPU the two
+end bit-identical.
+
+Output: ``models/pretext/maml.pt`` in the pretext checkpoints' format (kind ``maml``: the
+detector's extractor + heads, and the inner-loop settings in ``extra``), the curves CSV
+(iteration, pre_query_loss, post_query_loss, val_pre, val_post, seconds; the val cells are
+empty between validations), a PNG of the curves and, optionally, a JSON report with the task
+list and its sizes.
+
+Learned per-layer inner learning rates (Meta-SGD) are not implemented.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+from torch.func import functional_call
+
+from pipeline import patches as patches_mod
+from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.models import (
+    BallDetector,
+    DetectionTask,
+    ModelConfig,
+    load_checkpoint,
+    load_into_detector,
+    save_checkpoint,
+    split_state,
+)
+from pipeline.models.task import Task
+from pipeline.store import atomic_file, write_json
+from pipeline.training import (
+    STATE_FORMAT,
+    STATE_VERSION,
+    PatchData,
+    _cpu_copy,
+    _Live,
+    _load_state,
+    _threads,
+    epoch_rng,
+    seed_everything,
+    select_device,
+    write_history_csv,
+)
+
+log = logging.getLogger(__name__)
+
+CONDITION_SOURCES = ("auto", "metadata", "kmeans")
+INNER_LAYERS = ("all", "heads")
+CSV_COLUMNS = ["iteration", "pre_query_loss", "post_query_loss", "val_pre", "val_post", "seconds"]
+# Settings a resumed run may change: they do not change the maths on the CPU.
+_RESUMABLE_CHANGES = ("device", "threads", "progress")
+
+Params = dict[str, torch.Tensor]
+
+
+@dataclass
+class MamlParams:
+    """``maml`` section of params.yaml."""
+
+    init: str = "random"  # random, or a checkpoint (e.g. models/pretext/edge.pt) loaded into the detector
+    model: dict = field(default_factory=dict)  # ModelConfig overrides for init random (a checkpoint brings its own)
+    conditions: str = "auto"  # auto: the condition metadata when present, else k-means; or metadata / kmeans
+    n_conditions: int = 4  # k of the k-means fallback
+    holdout: list[str] = field(default_factory=list)  # conditions left out of meta-training (for adapt)
+    meta_iterations: int = 50
+    meta_batch: int = 3  # tasks per meta-iteration (drawn without replacement where there are enough)
+    support: int = 16  # patches per support set
+    query: int = 32  # patches per query set
+    ball_fraction: float = 0.5  # share of balls in a support set (and adapt's shots), where a task has enough
+    query_ball_fraction: float | None = None  # the same for query sets; null: the task's own share (as deployed)
+    inner_steps: int = 1  # K
+    adapt_steps: int = 5  # default steps of the adapt command from this initialisation (MAML tests with more too)
+    inner_lr: float = 0.02  # SGD step of the inner loop
+    inner_layers: str = "all"  # all, or heads (ANIL: classifier + regressor adapt, the extractor is shared)
+    first_order: bool = False  # true: FOMAML (no second-order terms)
+    outer_lr: float = 1e-3  # Adam
+    grad_clip: float = 10.0  # max norm of the meta-gradient; 0 = off
+    reg_weight: float = 1.0  # weight of the (x, y, r) L1 term of the detector loss
+    val_every: int = 10  # iterations between validations (and the last iteration); 0 = never
+    val_episodes: int = 2  # fixed support/query draws per validation task
+    checkpoint_every: int = 10  # iterations between saved meta-training states (and the last one)
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 1  # torch CPU threads; support sets of 16 gain nothing from more; 0 = torch's default
+
+    def validate(self) -> list[str]:
+        problems = []
+        for name in ("meta_iterations", "meta_batch", "support", "query", "inner_steps", "adapt_steps",
+                     "n_conditions", "val_episodes"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("val_every", "checkpoint_every", "seed", "threads"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("inner_lr", "outer_lr", "grad_clip", "reg_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                problems.append(f"{name}: must be a finite number >= 0, got {value}")
+        for name in ("ball_fraction", "query_ball_fraction"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value <= 1:
+                problems.append(f"{name}: must be in 0..1, got {value}")
+        if self.conditions not in CONDITION_SOURCES:
+            problems.append(f"conditions: must be one of {list(CONDITION_SOURCES)}, got {self.conditions!r}")
+        if self.inner_layers not in INNER_LAYERS:
+            problems.append(f"inner_layers: must be one of {list(INNER_LAYERS)}, got {self.inner_layers!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            problems.append(f"device: must be auto, cpu or cuda, got {self.device!r}")
+        known = {f.name for f in fields(ModelConfig)}
+        problems += [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
+        return problems
+
+    def checked(self) -> MamlParams:
+        problems = self.validate()
+        if problems:
+            raise ParamsError("invalid settings:\n  " + "\n  ".join(f"maml.{p}" for p in problems))
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Tasks: deployment conditions, from metadata or colour clusters
+
+
+def kmeans(points: np.ndarray, k: int, seed: int = 0, restarts: int = 10, iterations: int = 100
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """(labels [N], centres [k, D]) of Lloyd's k-means with k-means++ starts; the best of
+    ``restarts`` by inertia. Deterministic for a seed."""
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    if not 1 <= k <= n:
+        raise PipelineError(f"k-means: cannot make {k} clusters of {n} frames (lower maml.n_conditions)")
+    rng = np.random.default_rng(seed)
+    best = (math.inf, None, None)
+    for _ in range(restarts):
+        centres = points[[rng.integers(n)]]
+        for _ in range(1, k):  # k-means++: the next centre with probability ~ squared distance
+            d2 = ((points[:, None] - centres[None]) ** 2).sum(-1).min(1)
+            p = d2 / d2.sum() if d2.sum() > 0 else np.full(n, 1 / n)
+            centres = np.vstack([centres, points[rng.choice(n, p=p)]])
+        for _ in range(iterations):
+            labels = ((points[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
+            moved = np.array([points[labels == j].mean(0) if (labels == j).any() else centres[j] for j in range(k)])
+            if np.allclose(moved, centres):
+                break
+            centres = moved
+        labels = ((points[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
+        inertia = float(((points - centres[labels]) ** 2).sum())
+        if inertia < best[0] - 1e-12:
+            best = (inertia, labels, centres)
+    return best[1], best[2]
+
+
+def frame_colour_stats(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(frame ids [F], features [F, 6]): mean and std of L*, a*, b* over the pixels of each frame's patches."""
+    import cv2
+
+    size = int(table["size"].iloc[0])
+    pixels = np.frombuffer(b"".join(table["pixels"].tolist()), np.uint8).reshape(len(table), size * size, 3)
+    lab = cv2.cvtColor(pixels.astype(np.float32) / 255, cv2.COLOR_RGB2Lab)  # L 0..100, a/b about -127..127
+    frames, inverse = np.unique(table["frame_id"].astype(str).to_numpy(), return_inverse=True)
+    feats = np.zeros((len(frames), 6))
+    for f in range(len(frames)):
+        px = lab[inverse == f].reshape(-1, 3).astype(np.float64)
+        feats[f] = np.concatenate([px.mean(0), px.std(0)])
+    return frames, feats
+
+
+def cluster_conditions(table: pd.DataFrame, k: int, seed: int = 0) -> np.ndarray:
+    """Per patch of ``table``: ``cluster_j`` of its frame's colour statistics (j in order of mean L*)."""
+    frames, feats = frame_colour_stats(table)
+    std = feats.std(0)
+    z = (feats - feats.mean(0)) / np.where(std > 0, std, 1)
+    labels, centres = kmeans(z, k, seed)
+    order = np.argsort(np.argsort(centres[:, 0], kind="stable"), kind="stable")  # rank by lightness
+    name_of = dict(zip(frames, (f"cluster_{order[j]}" for j in labels)))
+    return table["frame_id"].astype(str).map(name_of).to_numpy(str)
+
+
+def assign_conditions(data: PatchData, source: str, n_conditions: int, seed: int,
+                      table: Callable[[], pd.DataFrame] | pd.DataFrame | None = None) -> tuple[PatchData, str]:
+    """(data with its task names in ``conditions``, "metadata" or "kmeans"). ``table``: the
+    patches table (or a function reading it) the k-means fallback needs for frame ids; rows
+    in the order of ``data``."""
+    known = set(data.conditions.tolist()) - {"unknown"}
+    has_metadata = len(known) >= 2 and not (data.conditions == "unknown").any()
+    if source == "metadata" and not has_metadata:
+        raise PipelineError(f"maml.conditions is metadata, but the patches carry {len(known)} condition(s) "
+                            f"{sorted(known)}{' and some none' if (data.conditions == 'unknown').any() else ''}; "
+                            "need >= 2 on every patch (or use conditions: kmeans / auto)")
+    if source == "metadata" or (source == "auto" and has_metadata):
+        return data, "metadata"
+    if table is None:
+        raise PipelineError("k-means conditions need the patches table (frame ids)")
+    table = table() if callable(table) else table
+    if len(table) != len(data):
+        raise PipelineError(f"patches table has {len(table)} rows, data {len(data)}")
+    conditions = cluster_conditions(table, n_conditions, seed)
+    return replace(data, conditions=conditions), "kmeans"
+
+
+@dataclass
+class TaskInfo:
+    """One task (condition) and its sizes, per split."""
+
+    name: str
+    patches: dict[str, int]  # split -> patches
+    balls: dict[str, int]  # split -> ball patches
+    role: str  # meta-train, or holdout
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def task_table(data: PatchData, holdout: list[str] | tuple = ()) -> list[TaskInfo]:
+    """Every condition of ``data`` with its patch and ball counts per split."""
+    labels = data.labels_np
+    out = []
+    for name in sorted(set(data.conditions.tolist())):
+        mine = data.conditions == name
+        splits = sorted(set(data.splits[mine].tolist()))
+        out.append(TaskInfo(name, {s: int((mine & (data.splits == s)).sum()) for s in splits},
+                            {s: int((mine & (data.splits == s) & (labels == 1)).sum()) for s in splits},
+                            "holdout" if name in holdout else "meta-train"))
+    return out
+
+
+def tasks_by_condition(data: PatchData) -> dict[str, PatchData]:
+    return {name: data.subset(data.conditions == name) for name in sorted(set(data.conditions.tolist()))}
+
+
+# --------------------------------------------------------------------------------------------
+# Episodes
+
+
+def draw_balanced(labels: np.ndarray, sizes: tuple[int, ...], fraction: float | None | tuple[float | None, ...],
+                  rng: np.random.Generator, what: str = "task") -> list[np.ndarray]:
+    """Disjoint index sets of the given sizes from patches with these labels, drawn in turn.
+
+    ``fraction`` (one for all sets, or one per set): the share of balls in a set where enough
+    are left (else every ball left, the rest no-ball patches, or balls where those run short);
+    None: a plain random draw, i.e. the patches' own share of balls."""
+    total = sum(sizes)
+    if total > len(labels):
+        raise PipelineError(f"{what}: {len(labels)} patches, too few for {' + '.join(map(str, sizes))} = {total} "
+                            "(lower maml.support / maml.query or --shots)")
+    fractions = fraction if isinstance(fraction, tuple) else (fraction,) * len(sizes)
+    balls = list(rng.permutation(np.flatnonzero(labels == 1)))
+    others = list(rng.permutation(np.flatnonzero(labels != 1)))
+    out = []
+    for n, f in zip(sizes, fractions):
+        if f is None:
+            pool = np.array(balls + others, dtype=np.int64)
+            chosen = set(rng.choice(pool, n, replace=False).tolist())
+            take_balls = [i for i in balls if i in chosen]
+        else:
+            want = min(round(f * n), len(balls))
+            want = max(want, n - len(others))  # too few no-ball patches: more balls instead
+            take_balls = balls[:want]
+        k = len(take_balls)
+        taken = set(take_balls)
+        take_others = others[:n - k]
+        balls = [i for i in balls if i not in taken]
+        others = others[n - k:]
+        out.append(np.sort(np.array(take_balls + take_others, dtype=np.int64)))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The inner loop (one function for meta-training and adaptation)
+
+
+def adaptable_names(model: nn.Module, inner_layers: str = "all") -> list[str]:
+    """Parameter names the inner loop adapts: all, or (ANIL) everything outside ``model.extractor``."""
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    if inner_layers == "all":
+        return names
+    if inner_layers != "heads":
+        raise PipelineError(f"inner_layers: must be one of {list(INNER_LAYERS)}, got {inner_layers!r}")
+    if not hasattr(model, "extractor"):
+        raise PipelineError("inner_layers heads needs a model with an .extractor (the detector)")
+    return [n for n in names if not n.startswith("extractor.")]
+
+
+def inner_loop(model: nn.Module, params: Params, names: list[str], loss_fn: Callable[[object], torch.Tensor],
+               inputs: torch.Tensor, steps: int, lr: float, *, first_order: bool = False,
+               differentiable: bool = True) -> Params:
+    """``steps`` SGD steps of ``loss_fn(model(inputs))`` on the parameters ``names`` of ``params``
+    (the model run with ``functional_call`` on them); returns the adapted parameter dict.
+
+    ``differentiable``: the result stays a function of ``params`` (meta-training): with
+    ``first_order`` False through the inner gradients too (``create_graph=True``, second order),
+    with ``first_order`` True only through the identity path (FOMAML). ``differentiable`` False:
+    plain fine-tuning (adaptation, validation); pass leaf tensors that require grad."""
+    params = dict(params)
+    create_graph = differentiable and not first_order
+    for _ in range(steps):
+        loss = loss_fn(functional_call(model, params, (inputs,)))
+        grads = torch.autograd.grad(loss, [params[n] for n in names], create_graph=create_graph,
+                                    allow_unused=True, materialize_grads=True)
+        for n, g in zip(names, grads):
+            if not create_graph:
+                g = g.detach()
+            new = params[n] - lr * g
+            params[n] = new if differentiable else new.detach().requires_grad_()
+    return params
+
+
+def episode_loss(model: nn.Module, params: Params, names: list[str], task: Task, support, query, steps: int,
+                 lr: float, *, first_order: bool = False, differentiable: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor, Params]:
+    """(query loss before adaptation (no graph), query loss after ``steps`` inner steps on the
+    support set (a function of ``params`` when ``differentiable``), adapted parameters).
+    ``support`` / ``query``: (images, labels) as ``PatchData.batch`` gives them."""
+    (xs, ls), (xq, lq) = support, query
+    ts, tq = task.targets(xs, ls), task.targets(xq, lq)
+    with torch.no_grad():
+        pre = task.loss(functional_call(model, params, (xq,)), tq)[0]
+    adapted = inner_loop(model, params, names, lambda out: task.loss(out, ts)[0], xs, steps, lr,
+                         first_order=first_order, differentiable=differentiable)
+    if differentiable:
+        post = task.loss(functional_call(model, adapted, (xq,)), tq)[0]
+    else:
+        with torch.no_grad():
+            post = task.loss(functional_call(model, adapted, (xq,)), tq)[0]
+    return pre, post, adapted
+
+
+def leaf_params(model: nn.Module) -> Params:
+    """Detached copies of the model's parameters that require grad (the start of an adaptation)."""
+    return {n: p.detach().clone().requires_grad_() for n, p in model.named_parameters()}
+
+
+# --------------------------------------------------------------------------------------------
+# Meta-training
+
+
+@dataclass
+class MetaResult:
+    history: list[dict]
+    best_iteration: int  # 1-based; the last iteration when there is no validation
+    best_val_post: float  # nan without validation
+    iterations_run: int  # by this call (0 when a finished run was resumed)
+    state_path: Path | None
+    seconds: float
+
+    @property
+    def final(self) -> dict:
+        return self.history[-1] if self.history else {}
+
+
+def _val_episodes(tasks: Mapping[str, PatchData], params: MamlParams) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    rng = epoch_rng(params.seed, 0, 3)
+    out = []
+    for name, data in tasks.items():
+        for _ in range(params.val_episodes):
+            s, q = draw_balanced(data.labels_np, (params.support, params.query),
+                                 (params.ball_fraction, params.query_ball_fraction), rng, f"validation task {name!r}")
+            out.append((name, s, q))
+    return out
+
+
+def validate_tasks(model, task, names, val_tasks, episodes, params: MamlParams) -> tuple[float, float]:
+    """Mean (pre, post) adaptation query loss over the fixed validation episodes."""
+    pres, posts = [], []
+    for name, s, q in episodes:
+        data = val_tasks[name]
+        pre, post, _ = episode_loss(model, leaf_params(model), names, task, data.batch(s), data.batch(q),
+                                    params.inner_steps, params.inner_lr, differentiable=False)
+        pres.append(pre.item())
+        posts.append(post.item())
+    return float(np.mean(pres)), float(np.mean(posts))
+
+
+def _fingerprint(params: MamlParams, extra: dict) -> dict:
+    settings = {k: v for k, v in asdict(params).items() if k not in _RESUMABLE_CHANGES}
+    return json.loads(json.dumps({"maml": settings, **extra}))
+
+
+def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks: Mapping[str, PatchData],
+               params: MamlParams, *, task: Task | None = None, state_path: str | Path | None = None,
+               metrics_csv: str | Path | None = None, live_dir: str | Path | None = None, resume: bool = False,
+               progress: bool = False, fingerprint_extra: dict | None = None,
+               on_iteration_end: Callable[[dict], None] | None = None) -> MetaResult:
+    """Meta-train ``model``'s parameters (in place) over ``train_tasks`` (name -> patches of that
+    task's train split); validate on ``val_tasks``. Returns with the kept initialisation (lowest
+    validation post-adaptation loss, else the last) loaded into ``model``.
+
+    ``task``: loss and targets (default ``DetectionTask(params.reg_weight)``); ``model`` any
+    module whose outputs ``task.loss`` takes. ``state_path``: the meta-training state (every
+    ``checkpoint_every`` iterations), ``resume`` continues from it when its settings match.
+    ``on_iteration_end``: called with each row after its state is saved (tests interrupt with it).
+    """
+    params.checked()
+    started = time.perf_counter()
+    task = task or DetectionTask(params.reg_weight)
+    if not train_tasks:
+        raise PipelineError("meta-training needs at least one task")
+    for name, data in train_tasks.items():
+        if len(data) < params.support + params.query:
+            raise PipelineError(f"task {name!r}: {len(data)} train patches, too few for support {params.support} "
+                                f"+ query {params.query} (lower maml.support / maml.query)")
+    val_tasks = {n: d for n, d in val_tasks.items() if len(d) >= params.support + params.query}
+    device = select_device(params.device)
+    train_tasks = {n: d.to(device) for n, d in train_tasks.items()}
+    val_tasks = {n: d.to(device) for n, d in val_tasks.items()}
+    model.to(device).train()  # BatchNorm, where configured: batch statistics throughout (transductive)
+    names = adaptable_names(model, params.inner_layers)
+    task_names = sorted(train_tasks)
+    episodes = _val_episodes(val_tasks, params)
+    optimizer = torch.optim.Adam(model.parameters(), lr=params.outer_lr)
+    fingerprint = _fingerprint(params, {"tasks": {n: len(d) for n, d in sorted(train_tasks.items())},
+                                        **(fingerprint_extra or {})})
+    state_path = Path(state_path) if state_path else None
+
+    start, history, best_val, best_iteration = 0, [], math.inf, 0
+    best_state = _cpu_copy(model.state_dict())
+    if resume and state_path is not None and state_path.is_file():
+        state = _load_state(state_path)
+        if state.get("fingerprint") != fingerprint:
+            log.warning("%s was saved with other settings: not resuming, meta-training afresh", state_path)
+        else:
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            start, history = state["iteration"], state["history"]
+            best_val, best_iteration, best_state = state["best_val"], state["best_iteration"], state["best_model"]
+            log.info("resuming maml from iteration %d (%s)", start, state_path)
+    first = start
+
+    live = _Live(Path(live_dir) if live_dir else None, history)
+    bar = None
+    try:
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=params.meta_iterations, initial=start, desc="maml", unit="it", dynamic_ncols=True)
+        for it in range(start + 1, params.meta_iterations + 1):
+            t0 = time.perf_counter()
+            rng = epoch_rng(params.seed, it)
+            batch = rng.choice(len(task_names), params.meta_batch, replace=params.meta_batch > len(task_names))
+            optimizer.zero_grad(set_to_none=True)
+            params_now = dict(model.named_parameters())
+            pres, posts = [], []
+            for t in batch:
+                data = train_tasks[task_names[t]]
+                s, q = draw_balanced(data.labels_np, (params.support, params.query),
+                                     (params.ball_fraction, params.query_ball_fraction), rng, f"task {task_names[t]!r}")
+                pre, post, _ = episode_loss(model, params_now, names, task, data.batch(s), data.batch(q),
+                                            params.inner_steps, params.inner_lr, first_order=params.first_order)
+                if not math.isfinite(post.item()):
+                    raise PipelineError(f"meta-training diverged: query loss {post.item()} at iteration {it} "
+                                        f"(task {task_names[t]!r}); lower maml.inner_lr or maml.outer_lr")
+                (post / len(batch)).backward()  # accumulate: one task's graph alive at a time
+                pres.append(pre.item())
+                posts.append(post.item())
+            if params.grad_clip:
+                nn.utils.clip_grad_norm_(model.parameters(), params.grad_clip)
+            optimizer.step()
+            row = {"iteration": it, "pre_query_loss": float(np.mean(pres)), "post_query_loss": float(np.mean(posts))}
+            last = it == params.meta_iterations
+            if episodes and params.val_every and (it % params.val_every == 0 or last):
+                row["val_pre"], row["val_post"] = validate_tasks(model, task, names, val_tasks, episodes, params)
+                if row["val_post"] < best_val:
+                    best_val, best_iteration = row["val_post"], it
+                    best_state = _cpu_copy(model.state_dict())
+            row["seconds"] = round(time.perf_counter() - t0, 4)
+            history.append(row)
+            if state_path is not None and (last or (params.checkpoint_every and it % params.checkpoint_every == 0)):
+                _save_meta_state(state_path, fingerprint, model, optimizer, it, history, best_val, best_iteration,
+                                 best_state)
+            if metrics_csv is not None:
+                write_history_csv(metrics_csv, history, CSV_COLUMNS)
+            live.log(row)
+            if bar is not None:
+                bar.update()
+                bar.set_postfix(pre=f"{row['pre_query_loss']:.3f}", post=f"{row['post_query_loss']:.3f}")
+            if on_iteration_end is not None:
+                on_iteration_end(row)
+    finally:
+        if bar is not None:
+            bar.close()
+        live.close()
+    if metrics_csv is not None and not Path(metrics_csv).is_file():
+        write_history_csv(metrics_csv, history, CSV_COLUMNS)
+    if not episodes or not math.isfinite(best_val):
+        best_iteration, best_state = len(history), _cpu_copy(model.state_dict())
+    model.load_state_dict(best_state)
+    return MetaResult(history, best_iteration, best_val if math.isfinite(best_val) else math.nan,
+                      len(history) - first, state_path, time.perf_counter() - started)
+
+
+def _save_meta_state(path: Path, fingerprint, model, optimizer, iteration, history, best_val, best_iteration,
+                     best_state) -> None:
+    state = {"format": STATE_FORMAT, "version": STATE_VERSION, "kind": "maml", "fingerprint": fingerprint,
+             "model": _cpu_copy(model.state_dict()), "optimizer": optimizer.state_dict(), "iteration": iteration,
+             "history": history, "best_val": best_val, "best_iteration": best_iteration, "best_model": best_state}
+    with atomic_file(path) as f:
+        torch.save(state, f)
+
+
+# --------------------------------------------------------------------------------------------
+# The stage
+
+
+def load_config(params_path: str | Path, overrides: dict | None = None) -> MamlParams:
+    """The ``maml`` section of ``params_path`` (+ overrides, None = not given), checked."""
+    from pipeline.params import stage_config
+
+    return stage_config(MamlParams, params_path, "maml", overrides).checked()
+
+
+def build_detector(params: MamlParams, patch_size: int) -> tuple[BallDetector, dict]:
+    """(seeded detector, init report): random, or a checkpoint's weights in a detector of its config."""
+    seed_everything(params.seed)
+    if params.init == "random":
+        try:
+            config = ModelConfig(**{**params.model, "patch_size": patch_size})
+        except (TypeError, ValueError) as e:
+            raise ParamsError(f"maml.model: {e}") from None
+        return BallDetector(config), {"init": "random"}
+    checkpoint = load_checkpoint(params.init)
+    config = checkpoint.config
+    if config.patch_size != patch_size:
+        raise InputError(params.init, f"checkpoint for {config.patch_size}-pixel patches, the data has {patch_size}")
+    if params.model and any(getattr(config, k) != v for k, v in params.model.items()):
+        log.warning("maml.model %s ignored: the initialisation %s brings its own config", params.model, params.init)
+    detector = BallDetector(config)
+    report = load_into_detector(detector, checkpoint)
+    log.info("maml init %s (%s): %s", params.init, checkpoint.kind, report.summary())
+    return detector, {"init": str(params.init), "init_kind": checkpoint.kind, "transfer": report.summary(),
+                      "transferred": len(report.transferred), "missing": len(report.missing)}
+
+
+@dataclass
+class MamlStageResult:
+    tasks: list[TaskInfo]
+    condition_source: str
+    meta: MetaResult
+    init: dict
+    seconds: float
+
+    def report(self) -> dict:
+        final = self.meta.final
+        best = next((r for r in self.meta.history if r["iteration"] == self.meta.best_iteration), final)
+        return {"condition_source": self.condition_source, "tasks": [t.to_dict() for t in self.tasks],
+                "init": self.init, "iterations": len(self.meta.history), "best_iteration": self.meta.best_iteration,
+                "val_pre": best.get("val_pre"), "val_post": best.get("val_post"),
+                "train_pre_final": final.get("pre_query_loss"), "train_post_final": final.get("post_query_loss"),
+                "seconds": round(self.seconds, 2)}
+
+    def summary(self) -> str:
+        r = self.report()
+        tasks = ", ".join(f"{t.name} ({t.patches.get('train', 0)} patches, {t.balls.get('train', 0)} balls"
+                          f"{', held out' if t.role == 'holdout' else ''})" for t in self.tasks)
+        val = (f"; val query loss {r['val_pre']:.4f} -> {r['val_post']:.4f} after adaptation"
+               if r["val_post"] is not None else "")
+        return (f"maml: {r['iterations']} meta-iterations over {self.condition_source} tasks [{tasks}] in "
+                f"{r['seconds']:.0f} s{val} (kept iteration {r['best_iteration']})")
+
+
+def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: str | Path,
+               figure_png: str | Path | None, params: MamlParams, *, report_json: str | Path | None = None,
+               resume: bool = False, progress: bool = True, live_dir: str | Path | None = None,
+               state_path: str | Path | None = None, keep_state: bool = False,
+               data: PatchData | None = None, table: pd.DataFrame | None = None) -> MamlStageResult:
+    """Stage ``maml``: tasks from the split folder, meta-training, checkpoint + CSV + PNG (+ JSON).
+
+    The meta-training state (default ``<checkpoint stem>.state.pt``) is deleted after a
+    successful run unless ``keep_state``. ``data`` / ``table`` skip reading ``splits_dir``."""
+    from pipeline.pretrain import load_splits
+
+    started = time.perf_counter()
+    params.checked()
+    out_checkpoint = Path(out_checkpoint)
+    state_path = Path(state_path) if state_path else out_checkpoint.with_name(out_checkpoint.stem + ".state.pt")
+    data = data if data is not None else load_splits(splits_dir)
+    if len(data) == 0:
+        raise PipelineError(f"maml: no patches in {splits_dir}")
+    data, source = assign_conditions(data, params.conditions, params.n_conditions, params.seed,
+                                     table if table is not None else lambda: patches_mod.read_patches(splits_dir))
+    known = sorted(set(data.conditions.tolist()))
+    unknown = [h for h in params.holdout if h not in known]
+    if unknown:
+        raise ParamsError(f"maml.holdout: unknown condition(s) {unknown} (the data has {known})")
+    tasks = task_table(data, params.holdout)
+    kept = data.subset(~np.isin(data.conditions, params.holdout))
+    train_tasks = {n: d for n, d in tasks_by_condition(kept.split("train")).items()}
+    val_tasks = tasks_by_condition(kept.split("val"))
+    if not train_tasks:
+        raise PipelineError(f"maml: no train-split patches outside the held-out conditions {params.holdout}")
+    if len(train_tasks) < 2:
+        log.warning("maml: a single meta-training task (%s): MAML degenerates to fine-tuning", list(train_tasks))
+    for name in set(val_tasks) - {n for n, d in val_tasks.items() if len(d) >= params.support + params.query}:
+        log.warning("maml: validation task %r has %d patches, fewer than support + query: not validated on",
+                    name, len(val_tasks[name]))
+    for t in tasks:
+        log.info("maml task %s (%s): patches %s, balls %s", t.name, t.role, t.patches, t.balls)
+
+    with _threads(params.threads):
+        model, init = build_detector(params, data.size)
+        meta = meta_train(model, train_tasks, val_tasks, params, state_path=state_path, metrics_csv=metrics_csv,
+                          live_dir=live_dir, resume=resume, progress=progress,
+                          fingerprint_extra={"init": init, "model": model.config.to_dict()})
+    result = MamlStageResult(tasks, source, meta, init, time.perf_counter() - started)
+    report = result.report()
+    extractor_state, heads_state = split_state(model)
+    save_checkpoint(out_checkpoint, kind="maml", extractor_state=extractor_state, heads_state=heads_state,
+                    config=model.config,
+                    metrics={k: report[k] for k in ("val_pre", "val_post", "train_pre_final", "train_post_final")
+                             if report[k] is not None},
+                    extra={"inner_lr": params.inner_lr, "inner_steps": params.inner_steps,
+                           "adapt_steps": params.adapt_steps,
+                           "inner_layers": params.inner_layers, "first_order": params.first_order,
+                           "support": params.support, "query": params.query, "condition_source": source,
+                           "tasks": [t.to_dict() for t in tasks], "holdout": list(params.holdout), **init,
+                           "best_iteration": meta.best_iteration, "iterations": len(meta.history),
+                           "params": asdict(params)})
+    if figure_png is not None:
+        figure(meta.history, figure_png, title=f"MAML ({'first' if params.first_order else 'second'} order, "
+                                               f"K={params.inner_steps}, inner {params.inner_layers})")
+    if report_json is not None:
+        write_json(report_json, report)
+    if not keep_state:
+        state_path.unlink(missing_ok=True)
+    return result
+
+
+def figure(history: list[dict], path: str | Path, title: str = "MAML") -> None:
+    """Pre- and post-adaptation query loss per meta-iteration (train tasks: thin lines and a
+    running mean; validation tasks: markers)."""
+    from pipeline.plots import plt, save
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    it = np.array([r["iteration"] for r in history])
+    for key, colour, label in (("pre_query_loss", "tab:grey", "before adaptation"),
+                               ("post_query_loss", "tab:blue", "after adaptation")):
+        y = np.array([r[key] for r in history])
+        ax.plot(it, y, color=colour, alpha=0.3, linewidth=0.8)
+        w = max(1, min(10, len(y) // 5))
+        if len(y):
+            smooth = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax.plot(it[w - 1:], smooth, color=colour, label=f"train tasks, {label}")
+    val = [r for r in history if "val_post" in r]
+    if val:
+        ax.plot([r["iteration"] for r in val], [r["val_pre"] for r in val], "s--", color="tab:grey", ms=4,
+                label="val tasks, before")
+        ax.plot([r["iteration"] for r in val], [r["val_post"] for r in val], "o--", color="tab:orange", ms=4,
+                label="val tasks, after")
+    ax.set_xlabel("meta-iteration")
+    ax.set_ylabel("query loss (BCE + L1)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------
+# Command adapt
+
+
+def f1_score(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    """F1 of the ball class at probability 0.5 (logit 0); 0 when there is neither a ball nor a detection."""
+    pred, truth = logits > 0, labels > 0.5
+    tp = int((pred & truth).sum())
+    fp, fn = int((pred & ~truth).sum()), int((~pred & truth).sum())
+    return 2 * tp / (2 * tp + fp + fn) if tp else 0.0
+
+
+def evaluate_detector(model: nn.Module, params: Params, data: PatchData, task: Task, batch_size: int = 256
+                      ) -> dict[str, float]:
+    """Loss (patch-weighted mean over batches), accuracy and ball F1 of ``model`` run on ``params``."""
+    logits, totals, count = [], 0.0, 0
+    with torch.no_grad():
+        for start in range(0, len(data), batch_size):
+            index = np.arange(start, min(start + batch_size, len(data)))
+            images, labels = data.batch(index)
+            out = functional_call(model, params, (images,))
+            loss, _ = task.loss(out, task.targets(images, labels))
+            totals += loss.item() * len(index)
+            count += len(index)
+            logits.append(out[0])
+    logits_all = torch.cat(logits)
+    return {"loss": totals / max(count, 1), "f1": f1_score(logits_all, data.labels),
+            "accuracy": float(((logits_all > 0) == (data.labels > 0)).float().mean())}
+
+
+@dataclass
+class AdaptResult:
+    condition: str
+    shots: int
+    shot_balls: int
+    eval_patches: int
+    eval_balls: int
+    steps: int
+    lr: float
+    inner_layers: str
+    before: dict
+    after: dict
+    init: str
+    out: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        b, a = self.before, self.after
+        return (f"adapt {self.condition}: {self.steps} steps (lr {self.lr:g}, {self.inner_layers}) on {self.shots} "
+                f"patches ({self.shot_balls} balls); held-out {self.eval_patches} patches ({self.eval_balls} balls): "
+                f"loss {b['loss']:.4f} -> {a['loss']:.4f}, F1 {b['f1']:.3f} -> {a['f1']:.3f}, "
+                f"accuracy {b['accuracy']:.3f} -> {a['accuracy']:.3f}; wrote {self.out}")
+
+
+def condition_data(source: str | Path, condition: str | None = None) -> tuple[PatchData, PatchData, str]:
+    """(pool to draw the shots from, held-out evaluation data, condition name) of one condition.
+
+    A split folder (manifest.csv present): the condition's patches, shots from its train split
+    (all of it when it has none), evaluation on its val + test splits (the rest when those are
+    empty), so whole logs separate shots from evaluation. Any other patches folder: all patches
+    are the condition; evaluation on the patches of frames other than the shots' (the caller
+    removes those) - returned here as the same pool twice."""
+    from pipeline.pretrain import load_splits
+
+    source = Path(source)
+    if (source / "manifest.csv").is_file():
+        data = load_splits(source)
+        known = sorted(set(data.conditions.tolist()))
+        if condition is None:
+            if len(known) != 1:
+                raise PipelineError(f"{source} holds conditions {known}: pick one with --condition")
+            condition = known[0]
+        if condition not in known:
+            raise InputError(source / "patches.parquet", f"no condition {condition!r} (known: {known})")
+        mine = data.subset(data.conditions == condition)
+        pool = mine.split("train") if (mine.splits == "train").any() else mine
+        held = mine.subset(np.isin(mine.splits, ["val", "test"]))
+        return pool, held, condition
+    if not (source / "patches.parquet").is_file():
+        raise InputError(source, "neither a split folder (manifest.csv) nor a patches folder (patches.parquet)")
+    table = patches_mod.read_patches(source)
+    data = PatchData.from_table(table, None, source / "patches.parquet")
+    data = replace(data, splits=table["frame_id"].astype(str).to_numpy(str))  # frame ids, to hold out whole frames
+    name = condition or (sorted(set(data.conditions.tolist())) + ["unknown"])[0]
+    return data, data, name
+
+
+def adapt(init: str | Path, source: str | Path, out_checkpoint: str | Path, *, condition: str | None = None,
+          shots: int = 16, steps: int | None = None, lr: float | None = None, inner_layers: str | None = None,
+          ball_fraction: float = 0.5, seed: int = 0, device: str = "auto", reg_weight: float = 1.0,
+          threads: int = 1, data: tuple[PatchData, PatchData, str] | None = None) -> AdaptResult:
+    """Meta-adaptation: ``steps`` SGD steps (the inner loop of meta-training) from the
+    initialisation ``init`` on ``shots`` labelled patches of one condition (half balls where
+    possible), then loss / F1 / accuracy on a held-out part of that condition before and after;
+    writes the adapted detector (kind ``adapted``).
+
+    ``steps`` / ``lr`` / ``inner_layers`` default to the settings stored in a ``maml`` checkpoint
+    (``adapt_steps``, ``inner_lr``, ``inner_layers``; else 5 / 0.05 / all). ``data``: (pool, held-out, name) instead of
+    ``source`` (tests)."""
+    if shots < 1:
+        raise PipelineError(f"--shots must be >= 1, got {shots}")
+    checkpoint = load_checkpoint(init)
+    extra = checkpoint.extra if checkpoint.kind == "maml" else {}
+    steps = int(steps if steps is not None else extra.get("adapt_steps", extra.get("inner_steps", 5)))
+    lr = float(lr if lr is not None else extra.get("inner_lr", 0.05))
+    inner_layers = inner_layers or extra.get("inner_layers", "all")
+    if steps < 0 or not (math.isfinite(lr) and lr >= 0):
+        raise PipelineError(f"adapt: steps must be >= 0 and lr a finite number >= 0, got {steps}, {lr}")
+    pool, held, name = data if data is not None else condition_data(source, condition)
+    if condition is not None and name != condition:
+        raise PipelineError(f"adapt: asked for condition {condition!r}, the data is {name!r}")
+    rng = np.random.default_rng(seed)
+    (shot_index,) = draw_balanced(pool.labels_np, (shots,), ball_fraction, rng, f"condition {name!r}")
+    support = pool.subset(shot_index)
+    if held is pool:  # a plain patches folder: hold out every frame the shots came from
+        held = pool.subset(~np.isin(pool.splits, np.unique(support.splits)))
+    if len(held) == 0:
+        raise PipelineError(f"adapt: condition {name!r} has no held-out patches to evaluate on "
+                            f"({len(pool)} patches, {shots} shots)")
+    task = DetectionTask(reg_weight)
+    dev = select_device(device)
+    with _threads(threads):
+        seed_everything(seed)
+        model = BallDetector(checkpoint.config)
+        report = load_into_detector(model, checkpoint)
+        log.info("adapt init %s (%s): %s", init, checkpoint.kind, report.summary())
+        model.to(dev).train()  # BatchNorm, where configured: batch statistics (transductive, as meta-training)
+        support, held = support.to(dev), held.to(dev)
+        start = leaf_params(model)
+        names = adaptable_names(model, inner_layers)
+        before = evaluate_detector(model, start, held, task)
+        xs, ls = support.batch(np.arange(len(support)))
+        ts = task.targets(xs, ls)
+        adapted = inner_loop(model, start, names, lambda out: task.loss(out, ts)[0], xs, steps, lr,
+                             differentiable=False)
+        after = evaluate_detector(model, adapted, held, task)
+        with torch.no_grad():
+            for n, p in model.named_parameters():
+                p.copy_(adapted[n])
+    result = AdaptResult(condition=name, shots=len(support), shot_balls=int(support.labels.sum()),
+                         eval_patches=len(held), eval_balls=int(held.labels.sum()), steps=steps, lr=lr,
+                         inner_layers=inner_layers, before=before, after=after, init=str(init),
+                         out=str(out_checkpoint))
+    extractor_state, heads_state = split_state(model)
+    save_checkpoint(out_checkpoint, kind="adapted", extractor_state=extractor_state, heads_state=heads_state,
+                    config=model.config, metrics={**{f"before_{k}": v for k, v in before.items()},
+                                                  **{f"after_{k}": v for k, v in after.items()}},
+                    extra={"init": str(init), "init_kind": checkpoint.kind, "condition": name, "shots": len(support),
+                           "steps": steps, "lr": lr, "inner_layers": inner_layers, "seed": seed,
+                           "shot_patch_ids": support.patch_ids.tolist()})
+    return result

@@ -1,0 +1,868 @@
+"""The study report: the paper's Tables 1 and 2 beside ours, plots, and a static HTML page.
+
+Reads what the ``evaluate`` stage wrote (``results.json``, the predictions table), the per-epoch
+curves of the fine-tuned runs, the splits' patches (pixels for the galleries) and, where they
+exist, the pseudo-label quality, refinement audit and split summary. Writes ``results.md``, PNG
+figures, the figures' data for ``dvc plots`` and ``index.html`` (self-contained: no server, no
+external CSS or JS; images are PNG files beside it, referenced relatively).
+
+Every table is built once (:class:`Table`) and rendered both as Markdown and as HTML, so the
+two reports cannot disagree. Ours are mean ± half-width of the 95% t-interval over seeds; the
+paper reports one run per initialisation.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+
+from pipeline import metrics, schema, store
+
+# The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
+# tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.
+PAPER_TABLE1 = {
+    "maml": {"loss": 1.72119, "accuracy": 0.96129, "f1": 0.90398, "iou": 0.78397},
+    "edge": {"loss": 1.75486, "accuracy": 0.96142, "f1": 0.90298, "iou": 0.80340},
+    "triplet": {"loss": 1.76519, "accuracy": 0.96129, "f1": 0.90257, "iou": 0.79018},
+    "colorization": {"loss": 1.77139, "accuracy": 0.95869, "f1": 0.89667, "iou": 0.80776},
+    "random": {"loss": 1.77378, "accuracy": 0.95675, "f1": 0.89001, "iou": 0.79621},
+}
+# The paper's Table 2 ("Comparison of mAP in the IoU range 0.70-0.95", tab:map70-95).
+PAPER_TABLE2 = {"maml": 0.41502, "random": 0.38501}
+# The paper's row names, and its row order (inits not in the paper follow, alphabetically).
+PAPER_NAMES = {"maml": "MAML", "edge": "Edge Detection", "triplet": "Triplet Loss",
+               "colorization": "Colorization (MSE)", "random": "Base Model (Random Init)"}
+INIT_ORDER = ("maml", "edge", "triplet", "colorization", "random")
+METRIC_NAMES = {"loss": "Loss", "accuracy": "Accuracy", "precision": "Precision", "recall": "Recall",
+                "f1": "F1", "iou": "IoU", "ap50": "AP@0.5", "map_70_95": "mAP@0.70-0.95"}
+TABLE_METRICS = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
+DIFF_METRICS = ("loss", "accuracy", "f1", "iou", "map_70_95")
+BEYOND = "†"
+_COLOURS = {"maml": "tab:red", "edge": "tab:blue", "triplet": "tab:green", "colorization": "tab:purple",
+            "random": "tab:gray"}
+_EXTRA_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+SIMULATED_NOTE = ("The demo pipeline runs on simulated NAO frames (pipeline.simulate), not on the SPQR "
+                  "team's dataset: its numbers check the pipeline end to end, they neither confirm nor "
+                  "refute the paper's numbers.")
+SINGLE_RUN_NOTE = ("The paper reports a single training run per initialisation (no seeds, no intervals); ours "
+                   "are mean ± half-width of the 95% t-interval over seeds, so a gap between initialisations "
+                   "means something only where it exceeds that spread. Loss values are not comparable across "
+                   "the two implementations (different loss weighting).")
+
+
+# --------------------------------------------------------------------------------------------- the document
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[str]]
+    caption: str = ""
+
+
+@dataclass
+class Section:
+    title: str
+    blocks: list = field(default_factory=list)  # str paragraphs, Table, ("ul", [items])
+
+    def p(self, text: str) -> Section:
+        self.blocks.append(text)
+        return self
+
+    def table(self, table: Table) -> Section:
+        self.blocks.append(table)
+        return self
+
+    def ul(self, items: list[str]) -> Section:
+        self.blocks.append(("ul", items))
+        return self
+
+
+def to_markdown(title: str, sections: list[Section]) -> str:
+    def cell(text: str) -> str:
+        return str(text).replace("|", "\\|").replace("\n", " ")
+
+    lines = [f"# {title}", ""]
+    for s in sections:
+        lines += [f"## {s.title}", ""]
+        for b in s.blocks:
+            if isinstance(b, Table):
+                if b.caption:
+                    lines += [f"*{b.caption}*", ""]
+                lines.append("| " + " | ".join(cell(h) for h in b.header) + " |")
+                lines.append("|" + "|".join("---" for _ in b.header) + "|")
+                lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in b.rows]
+            elif isinstance(b, tuple):
+                lines += [f"- {item}" for item in b[1]]
+            else:
+                lines.append(b)
+            lines.append("")
+    return "\n".join(lines)
+
+
+def _e(text) -> str:
+    return html.escape(str(text), quote=True)
+
+
+def table_html(t: Table) -> str:
+    out = ["<table>"]
+    if t.caption:
+        out.append(f"<caption>{_e(t.caption)}</caption>")
+    out.append("<thead><tr>" + "".join(f"<th>{_e(h)}</th>" for h in t.header) + "</tr></thead><tbody>")
+    out += ["<tr>" + "".join(f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in t.rows]
+    out.append("</tbody></table>")
+    return "\n".join(out)
+
+
+def section_html(s: Section) -> str:
+    out = [f"<h2>{_e(s.title)}</h2>"]
+    for b in s.blocks:
+        if isinstance(b, Table):
+            out.append(table_html(b))
+        elif isinstance(b, tuple):
+            out.append("<ul>" + "".join(f"<li>{_e(i)}</li>" for i in b[1]) + "</ul>")
+        else:
+            out.append(f"<p>{_e(b)}</p>")
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------------------------ numbers
+
+
+def _num(x) -> float:
+    """A JSON number (null for NaN, see evaluate._finite) as a float."""
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
+
+
+def fmt_interval(iv: dict | None, digits: int = 4, sign: bool = False, n_expected: int | None = None) -> str:
+    """``mean ± half-width`` of an interval dict (evaluate.interval); just the mean for n=1;
+    ``(n=k)`` appended when k differs from ``n_expected`` (or always when that is None and k=1)."""
+    if not iv:
+        return "—"
+    mean, hi, n = _num(iv.get("mean")), _num(iv.get("hi")), int(iv.get("n") or 0)
+    if n == 0 or not math.isfinite(mean):
+        return "—"
+    text = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
+    if n >= 2 and math.isfinite(hi):
+        text += f" ± {hi - mean:.{digits}f}"
+    if (n_expected is None and n < 2) or (n_expected is not None and n != n_expected):
+        text += f" (n={n})"
+    return text
+
+
+def _fmt(x, digits: int = 4) -> str:
+    v = _num(x)
+    return f"{v:.{digits}f}" if math.isfinite(v) else "—"
+
+
+def _fraction_keys(results: dict) -> list[str]:
+    return sorted(results.get("summary", {}), key=float)
+
+
+def order_inits(inits) -> list[str]:
+    inits = set(inits)
+    return [i for i in INIT_ORDER if i in inits] + sorted(inits - set(INIT_ORDER))
+
+
+def init_name(init: str) -> str:
+    return PAPER_NAMES.get(init, init)
+
+
+def colour(init: str, inits: list[str]) -> str:
+    if init in _COLOURS:
+        return _COLOURS[init]
+    extra = [i for i in inits if i not in _COLOURS]
+    return _EXTRA_COLOURS[extra.index(init) % len(_EXTRA_COLOURS)] if init in extra else "black"
+
+
+def _interval(values: list[float]) -> dict:
+    from pipeline.evaluate import interval  # one definition of the seed interval
+
+    return interval(values)
+
+
+def per_condition(results: dict, fraction: str) -> dict[str, dict[str, dict[str, dict]]]:
+    """{init: {condition: {"f1": interval, "map_70_95": interval, "n": patches}}} over seeds at ``fraction``."""
+    runs = [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
+    out: dict = {}
+    for init in order_inits({r["init"] for r in runs}):
+        mine = [r for r in runs if r["init"] == init]
+        conditions = sorted({c for r in mine for c in r.get("test", {}).get("per_condition", {})})
+        out[init] = {}
+        for c in conditions:
+            rows = [r["test"]["per_condition"][c] for r in mine if c in r["test"].get("per_condition", {})]
+            out[init][c] = {m: _interval([_num(x.get(m)) for x in rows]) for m in ("f1", "map_70_95")}
+            out[init][c]["n"] = int(rows[0].get("n", 0)) if rows else 0
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ sections
+
+
+def study_sections(results: dict, data_note: str | None = None) -> list[Section]:
+    """The sections shared by results.md and index.html."""
+    fractions = _fraction_keys(results)
+    if not fractions:
+        return [Section("Results").p("No evaluated models in results.json.")]
+    top = fractions[-1]
+    summary = results["summary"]
+    sections = []
+
+    about = Section("About these numbers")
+    about.p(data_note or (results.get("data") or {}).get("note") or SIMULATED_NOTE)
+    about.p(SINGLE_RUN_NOTE)
+    about.p(f"{BEYOND}: the 95% interval of the paired difference (same seeds, same label subsets) excludes 0, "
+            "i.e. the difference is beyond the seed-to-seed spread.")
+    sections.append(about)
+
+    # Table 1 and Table 2, side by side, at the largest fraction.
+    inits = order_inits(set(summary[top]) | set(PAPER_TABLE1))
+    t1_metrics = ("loss", "accuracy", "f1", "iou")
+    header = ["Initialisation", "seeds"]
+    for m in t1_metrics:
+        header += [f"{METRIC_NAMES[m]} paper", f"{METRIC_NAMES[m]} ours"]
+    rows = []
+    for init in inits:
+        ours = summary[top].get(init, {})
+        n = int((ours.get("f1") or {}).get("n") or 0)
+        row = [init_name(init), str(n) if ours else "—"]
+        for m in t1_metrics:
+            row += [_fmt(PAPER_TABLE1.get(init, {}).get(m), 5), fmt_interval(ours.get(m), n_expected=n)]
+        rows.append(row)
+    t1 = Section(f"Table 1: loss, accuracy, F1, IoU (paper vs ours, label fraction {top})")
+    t1.table(Table(header, rows, "Paper: one run each (Table 1 of the paper). Ours: test split, mean ± 95% "
+                                 "half-width over seeds."))
+    gap = PAPER_TABLE1["maml"]["f1"] - PAPER_TABLE1["random"]["f1"]
+    sds = [_num(summary[top][i]["f1"].get("sd")) for i in summary[top]]
+    sds = [s for s in sds if math.isfinite(s)]
+    if sds:
+        t1.p(f"The paper's F1 gap MAML − random is {gap:.5f}; our seed-to-seed standard deviation of F1 is "
+             f"{min(sds):.4f}–{max(sds):.4f} depending on the initialisation.")
+    sections.append(t1)
+
+    rows = []
+    for init in order_inits(set(summary[top]) | set(PAPER_TABLE2)):
+        ours = summary[top].get(init, {})
+        n = int((ours.get("map_70_95") or {}).get("n") or 0)
+        rows.append([init_name(init), str(n) if ours else "—", _fmt(PAPER_TABLE2.get(init), 5),
+                     fmt_interval(ours.get("map_70_95"), n_expected=n)])
+    sections.append(Section(f"Table 2: mAP@0.70–0.95 (paper vs ours, label fraction {top})").table(Table(
+        ["Model", "seeds", "paper", "ours"], rows,
+        "Paper: Table 2 (MAML and the base model only). Ours: circle IoU, COCO 101-point interpolation.")))
+
+    # Label efficiency: every metric per fraction, then F1 / mAP across fractions.
+    eff = Section("Label efficiency")
+    eff.p("Each initialisation fine-tuned on nested subsets of the labelled train split (label fraction); "
+          "test metrics, mean ± 95% half-width over seeds.")
+    all_inits = order_inits({i for f in fractions for i in summary[f]})
+    header = ["Initialisation"] + [f"F1 @{f}" for f in fractions] + [f"mAP70-95 @{f}" for f in fractions]
+    rows = [[init_name(i)] + [fmt_interval(summary[f].get(i, {}).get("f1")) for f in fractions]
+            + [fmt_interval(summary[f].get(i, {}).get("map_70_95")) for f in fractions] for i in all_inits]
+    eff.table(Table(header, rows, "Test F1 and mAP@0.70–0.95 by labelled fraction"))
+    for f in fractions:
+        rows = []
+        for i in order_inits(summary[f]):
+            n = int((summary[f][i].get("f1") or {}).get("n") or 0)
+            rows.append([init_name(i), str(n)] + [fmt_interval(summary[f][i].get(m), n_expected=n)
+                                                  for m in TABLE_METRICS])
+        eff.table(Table(["Initialisation", "seeds"] + [METRIC_NAMES[m] for m in TABLE_METRICS], rows,
+                        f"All metrics at label fraction {f}"))
+    sections.append(eff)
+
+    # Paired differences from random.
+    versus = results.get("vs_random") or {}
+    diff = Section("Differences from random initialisation")
+    if not versus:
+        diff.p("Not available: no 'random' initialisation was evaluated, so there is no baseline to pair with.")
+    else:
+        diff.p("Paired difference (initialisation − random, same seed and label subset), mean ± 95% half-width "
+               f"over seeds; {BEYOND} marks an interval that excludes 0 (beyond seed spread). Lower is better "
+               "for loss, higher for the rest.")
+        for f in sorted(versus, key=float):
+            rows = []
+            for i in order_inits(versus[f]):
+                cells = []
+                for m in DIFF_METRICS:
+                    d = versus[f][i].get(m)
+                    cells.append(fmt_interval(d, sign=True) + (f" {BEYOND}" if d and d.get("beyond_seed_spread")
+                                                               else ""))
+                rows.append([init_name(i), str(int((versus[f][i].get("f1") or {}).get("n") or 0))] + cells)
+            diff.table(Table(["Initialisation", "pairs"] + [METRIC_NAMES[m] for m in DIFF_METRICS], rows,
+                             f"Difference from random at label fraction {f}"))
+    sections.append(diff)
+
+    # Per condition.
+    cond = per_condition(results, top)
+    conditions = sorted({c for v in cond.values() for c in v})
+    pc = Section(f"Per condition (label fraction {top})")
+    if conditions:
+        pc.p("Test F1 and mAP@0.70–0.95 on each lighting / environment condition's patches alone (the paper "
+             "claims robustness to outdoor shadows), mean ± 95% half-width over seeds.")
+        for m in ("f1", "map_70_95"):
+            rows = [[init_name(i)] + [fmt_interval(cond[i].get(c, {}).get(m)) for c in conditions] for i in cond]
+            pc.table(Table(["Initialisation"] + conditions, rows, f"{METRIC_NAMES[m]} per condition"))
+    else:
+        pc.p("Not available: results.json has no per-condition metrics.")
+    sections.append(pc)
+
+    # Negative-sampling protocol, F1 on hard negatives.
+    proto = results.get("protocol") or {}
+    neg = Section("Test set: negative-sampling protocol")
+    if proto:
+        neg.p("Patch F1 depends on how the no-ball patches are sampled (random field locations are easy, hard "
+              "negatives at ball-like blobs are not), so the protocol is part of every F1 above.")
+        items = [f"test patches: {proto.get('test_patches')}", f"ball patches: {proto.get('balls')}",
+                 f"random negatives: {proto.get('random_negatives')}",
+                 f"hard negatives: {proto.get('hard_negatives')}",
+                 f"negatives per ball: {_fmt(proto.get('negatives_per_ball'), 2)}",
+                 f"hard share of negatives: {_fmt(proto.get('hard_share_of_negatives'), 2)}"]
+        items += [f"condition {c}: {n} patches" for c, n in (proto.get("conditions") or {}).items()]
+        neg.ul(items)
+    else:
+        neg.p("Not available: results.json has no protocol.")
+    rows = [[init_name(i)] + [fmt_interval(summary[f].get(i, {}).get("hard_negatives_f1")) for f in fractions]
+            for i in all_inits]
+    neg.table(Table(["Initialisation"] + [f"F1 @{f}" for f in fractions], rows,
+                    "F1 on ball patches + hard negatives only (random negatives left out)"))
+    sections.append(neg)
+
+    best = results.get("best") or {}
+    chosen = Section("Model chosen as best")
+    if best:
+        chosen.p(f"{init_name(best.get('init', '?'))}: run {best.get('run')} ({best.get('checkpoint')}), chosen by "
+                 f"{best.get('chosen_by', 'validation loss')} (mean val loss {_fmt(best.get('mean_val_loss'))}, "
+                 f"this run {_fmt(best.get('val_loss'))}). The test split played no part in the choice.")
+    else:
+        chosen.p("Not available.")
+    sections.append(chosen)
+    return sections
+
+
+def headline(results: dict) -> list[str]:
+    fractions = _fraction_keys(results)
+    runs = results.get("runs", [])
+    proto = results.get("protocol") or {}
+    if not fractions:
+        return ["No evaluated models."]
+    top = fractions[-1]
+    seeds = sorted({r["seed"] for r in runs})
+    lines = [f"{len(runs)} fine-tuned models: {len(results['summary'][top])} initialisations × {len(seeds)} seed(s)"
+             f" × {len(fractions)} label fraction(s) ({', '.join(fractions)}); {proto.get('test_patches', '?')} test "
+             "patches."]
+    best = results.get("best") or {}
+    if best:
+        s = results["summary"][top].get(best.get("init"), {})
+        lines.append(f"Best by validation loss: {init_name(best['init'])} ({best.get('run')}); test F1 "
+                     f"{fmt_interval(s.get('f1'))}, mAP@0.70–0.95 {fmt_interval(s.get('map_70_95'))} "
+                     f"at fraction {top}.")
+    for init in order_inits(results["summary"][top]):
+        s = results["summary"][top][init]
+        lines.append(f"{init_name(init)}: F1 {fmt_interval(s.get('f1'))}, mAP@0.70–0.95 "
+                     f"{fmt_interval(s.get('map_70_95'))}, IoU {fmt_interval(s.get('iou'))}")
+    return lines
+
+
+def stage_sections(audit: dict | None, quality: dict | None, split: dict | None) -> list[Section]:
+    """Pseudo-label quality, refinement audit and split summary (each 'not available' when missing)."""
+    out = []
+    s = Section("Pseudo-labels (prelabel)")
+    if not quality:
+        s.p("Not available (no pseudo-label quality file).")
+    else:
+        s.p(f"Backend {quality.get('backend')} (version {quality.get('backend_version')}), score threshold "
+            f"{quality.get('score_threshold')}, {quality.get('frames')} frames; boxes per class: "
+            + ", ".join(f"{c} {n}" for c, n in (quality.get("boxes") or {}).items()) + ".")
+        q = quality.get("quality")
+        if not q:
+            s.p("No ground truth for these frames: pseudo-label quality not measured.")
+        else:
+            named = [("all", q.get("ball", {})), *(q.get("per_condition") or {}).items()]
+            rows = [[name, _fmt(r.get("precision"), 3), _fmt(r.get("recall"), 3), str(r.get("tp")), str(r.get("fp")),
+                     str(r.get("fn"))] for name, r in named]
+            s.table(Table(["condition", "precision", "recall", "TP", "FP", "FN"], rows,
+                          f"Ball pseudo-labels against the ground truth (IoU ≥ {q.get('iou')})"))
+    out.append(s)
+
+    s = Section("Refinement audit")
+    if not audit:
+        s.p("Not available (no refinement audit file).")
+    else:
+        s.p(f"{audit.get('frames_reviewed')} of {audit.get('frames_in_store')} frames reviewed "
+            f"({audit.get('frames_unreviewed')} unreviewed, which keep their pseudo-labels: "
+            f"{audit.get('keep_unreviewed')}). A pseudo box paired with a refined one at IoU ≥ "
+            f"{audit.get('moved_iou')} "
+            f"was kept, at IoU in [{audit.get('pair_iou')}, {audit.get('moved_iou')}) moved; unpaired pseudo boxes "
+            f"were deleted, unpaired refined ones added. Precision / recall: the pseudo-labels against the refined "
+            f"labels at IoU ≥ {audit.get('iou')}.")
+        cols = ("pseudo_boxes", "refined_boxes", "kept", "moved", "deleted", "added", "frames_changed")
+        rows = [[c] + [str(v.get(k, "—")) for k in cols] + [_fmt(v.get("precision"), 3), _fmt(v.get("recall"), 3)]
+                for c, v in (audit.get("classes") or {}).items()]
+        s.table(Table(["class", *cols, "precision", "recall"], rows, "Pseudo-labels vs refined labels per class"))
+    out.append(s)
+
+    s = Section("Splits")
+    if not split:
+        s.p("Not available (no split summary file).")
+    else:
+        s.p(f"Grouped by {split.get('group_by')} (no group in two splits), seed {split.get('seed')}, target "
+            "fractions " + ", ".join(f"{k} {v}" for k, v in (split.get("fractions") or {}).items()) + ".")
+        splits = split.get("splits") or {}
+        conditions = sorted({c for v in splits.values() for c in (v.get("per_condition") or {})})
+        rows = [[name] + [str(v.get(k, "—")) for k in ("frames", "groups", "patches", "positives", "share")]
+                + [str((v.get("per_condition") or {}).get(c, 0)) for c in conditions] for name, v in splits.items()]
+        s.table(Table(["split", "frames", "groups", "patches", "positives", "share"] + conditions, rows,
+                      "Patches per split (and per condition)"))
+    out.append(s)
+    return out
+
+
+# -------------------------------------------------------------------------------------------- plot data
+
+
+def runs_at(results: dict, fraction: str) -> list[dict]:
+    return [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
+
+
+def load_curves(results: dict, curves_dir: Path | None, fraction: str) -> pd.DataFrame:
+    """Long table (init, seed, run, epoch, val_loss) of the runs at ``fraction`` whose CSV exists
+    (``curves_dir/<init>-<seed>/<run>.csv``, else any ``curves_dir/*/<run>.csv``)."""
+    frames = []
+    for r in runs_at(results, fraction) if curves_dir is not None else []:
+        path = Path(curves_dir) / f"{r['init']}-{r['seed']}" / f"{r['run']}.csv"
+        if not path.is_file():
+            found = sorted(Path(curves_dir).glob(f"*/{r['run']}.csv"))
+            if not found:
+                continue
+            path = found[0]
+        c = pd.read_csv(path)
+        if {"epoch", "val_loss"} <= set(c.columns):
+            frames.append(pd.DataFrame({"init": r["init"], "seed": int(r["seed"]), "run": r["run"],
+                                        "epoch": c["epoch"].astype(int), "val_loss": c["val_loss"].astype(float)}))
+    if not frames:
+        return pd.DataFrame(columns=["init", "seed", "run", "epoch", "val_loss"])
+    return pd.concat(frames, ignore_index=True)
+
+
+def mean_curve(curves: pd.DataFrame) -> pd.DataFrame:
+    """Per-init mean val loss over seeds, at the epochs every seed of that init reached."""
+    out = []
+    for init, g in curves.groupby("init", sort=False):
+        last = g.groupby("seed")["epoch"].max().min()
+        m = g[g["epoch"] <= last].groupby("epoch", as_index=False)["val_loss"].mean()
+        out.append(m.assign(init=init))
+    return (pd.concat(out, ignore_index=True)[["init", "epoch", "val_loss"]] if out
+            else pd.DataFrame(columns=["init", "epoch", "val_loss"]))
+
+
+def label_efficiency(results: dict) -> pd.DataFrame:
+    rows = []
+    for f in _fraction_keys(results):
+        for init, s in results["summary"][f].items():
+            row = {"init": init, "fraction": float(f), "n": int((s.get("f1") or {}).get("n") or 0)}
+            for m in ("f1", "map_70_95"):
+                iv = s.get(m) or {}
+                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(iv.get("mean")), _num(iv.get("lo")), _num(iv.get("hi"))
+            rows.append(row)
+    return pd.DataFrame(rows, columns=["init", "fraction", "n", "f1", "f1_lo", "f1_hi", "map_70_95",
+                                       "map_70_95_lo", "map_70_95_hi"])
+
+
+def pr_curves(predictions: pd.DataFrame, fraction: float, max_points: int = 1000) -> pd.DataFrame:
+    """Precision-recall per init from the pooled test predictions of its seeds at ``fraction``."""
+    test = predictions[(predictions["split"] == "test") & np.isclose(predictions["fraction"].astype(float), fraction)]
+    out = []
+    for init in order_inits(test["init"].unique()):
+        g = test[test["init"] == init]
+        precision, recall, thresholds = metrics.precision_recall_curve(g["prob"].to_numpy(), g["label"].to_numpy())
+        if len(precision) > max_points:
+            keep = np.unique(np.linspace(0, len(precision) - 1, max_points).round().astype(int))
+            precision, recall, thresholds = precision[keep], recall[keep], thresholds[keep]
+        out.append(pd.DataFrame({"init": init, "recall": recall, "precision": precision, "threshold": thresholds,
+                                 "seeds": g["seed"].nunique()}))
+    return (pd.concat(out, ignore_index=True) if out
+            else pd.DataFrame(columns=["init", "recall", "precision", "threshold", "seeds"]))
+
+
+def condition_table(results: dict, fraction: str) -> pd.DataFrame:
+    rows = []
+    for init, conds in per_condition(results, fraction).items():
+        for c, v in conds.items():
+            row = {"init": init, "condition": c, "patches": v["n"]}
+            for m in ("f1", "map_70_95"):
+                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(v[m]["mean"]), _num(v[m]["lo"]), _num(v[m]["hi"])
+            rows.append(row)
+    return pd.DataFrame(rows, columns=["init", "condition", "patches", "f1", "f1_lo", "f1_hi", "map_70_95",
+                                       "map_70_95_lo", "map_70_95_hi"])
+
+
+def _write_csv(path: Path, df: pd.DataFrame) -> None:
+    with store.atomic_file(path, "w") as f:
+        df.to_csv(f, index=False, float_format="%.6g")
+
+
+def write_plot_data(plots_dir: Path, curves: pd.DataFrame, efficiency: pd.DataFrame, pr: pd.DataFrame,
+                    conditions: pd.DataFrame) -> list[Path]:
+    """Long tables for any tool, plus one file per init in sub-folders (``val_loss/<init>.csv``,
+    ``label_efficiency/<init>.csv``, ``pr/<init>.csv``) for dvc's multi-file plots, one line per file."""
+    plots_dir = Path(plots_dir)
+    written = []
+    for name, df in (("val_loss.csv", curves), ("label_efficiency.csv", efficiency), ("pr.csv", pr),
+                     ("per_condition.csv", conditions)):
+        _write_csv(plots_dir / name, df)
+        written.append(plots_dir / name)
+    per_init = {"val_loss": (mean_curve(curves), ["epoch", "val_loss"]),
+                "label_efficiency": (efficiency, ["fraction", "f1", "map_70_95"]),
+                "pr": (pr, ["recall", "precision", "threshold"])}
+    for folder, (df, cols) in per_init.items():
+        d = plots_dir / folder
+        for old in d.glob("*.csv") if d.is_dir() else []:
+            if old.stem not in set(df["init"]):
+                old.unlink()  # an init no longer in the study must not linger in dvc plots
+        for init, g in df.groupby("init", sort=False):
+            _write_csv(d / f"{schema.safe_name(init)}.csv", g[cols])
+            written.append(d / f"{schema.safe_name(init)}.csv")
+    return written
+
+
+# ------------------------------------------------------------------------------------------------- figures
+
+
+def _no_data(ax, text: str = "no data") -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes)
+
+
+def _yerr(y, lo, hi):
+    """Error bars from an interval; None where no interval exists (a single seed)."""
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return None
+    return np.vstack([np.where(np.isfinite(lo), y - lo, 0), np.where(np.isfinite(hi), hi - y, 0)])
+
+
+def plot_val_loss(curves: pd.DataFrame, path: Path, fraction: str) -> None:
+    from pipeline import plots
+
+    fig, ax = plots.plt.subplots(figsize=(7, 4))
+    inits = order_inits(curves["init"].unique())
+    means = mean_curve(curves)
+    for init in inits:
+        c = colour(init, inits)
+        for _, g in curves[curves["init"] == init].groupby("seed"):
+            ax.plot(g["epoch"], g["val_loss"], color=c, linewidth=0.8, alpha=0.45)
+        m = means[means["init"] == init]
+        n = curves.loc[curves["init"] == init, "seed"].nunique()
+        ax.plot(m["epoch"], m["val_loss"], color=c, linewidth=2.4, label=f"{init_name(init)} (n={n})")
+    if not inits:
+        _no_data(ax, "no per-epoch curves found")
+    else:
+        ax.legend(fontsize=8)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("validation loss")
+    ax.set_title(f"Validation loss per initialisation (label fraction {fraction}; thin: seeds, bold: mean)")
+    plots.save(fig, path)
+
+
+def plot_label_efficiency(eff: pd.DataFrame, path: Path) -> None:
+    from pipeline import plots
+
+    fig, axes = plots.plt.subplots(1, 2, figsize=(10, 4))
+    inits = order_inits(eff["init"].unique())
+    for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
+        for k, init in enumerate(inits):
+            g = eff[eff["init"] == init].sort_values("fraction")
+            x = g["fraction"].to_numpy() * (1 + 0.03 * (k - (len(inits) - 1) / 2))  # keep bars apart
+            y = g[m].to_numpy()
+            lo, hi = g[f"{m}_lo"].to_numpy(), g[f"{m}_hi"].to_numpy()
+            err = _yerr(y, lo, hi)
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color=colour(init, inits), label=init_name(init))
+        if len(eff) and eff["fraction"].min() > 0:
+            ax.set_xscale("log")
+        ax.set_xlabel("labelled fraction of the train split")
+        ax.set_ylabel(label)
+        if inits:
+            ax.legend(fontsize=8)
+        else:
+            _no_data(ax)
+    fig.suptitle("Label efficiency (mean and 95% interval over seeds)")
+    plots.save(fig, path)
+
+
+def plot_pr(pr: pd.DataFrame, path: Path, fraction: str) -> None:
+    from pipeline import plots
+
+    fig, ax = plots.plt.subplots(figsize=(5.5, 5))
+    inits = order_inits(pr["init"].unique())
+    for init in inits:
+        g = pr[pr["init"] == init]
+        ax.step(g["recall"], g["precision"], where="post", color=colour(init, inits),
+                label=f"{init_name(init)} ({int(g['seeds'].iloc[0])} seeds pooled)")
+    if inits:
+        ax.legend(fontsize=8)
+    else:
+        _no_data(ax)
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_title(f"Ball vs no ball, test patches (label fraction {fraction})")
+    plots.save(fig, path)
+
+
+def plot_conditions(cond: pd.DataFrame, path: Path, fraction: str) -> None:
+    from pipeline import plots
+
+    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4))
+    inits = order_inits(cond["init"].unique())
+    conditions = sorted(cond["condition"].unique())
+    width = 0.8 / max(len(inits), 1)
+    for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
+        for k, init in enumerate(inits):
+            g = cond[cond["init"] == init].set_index("condition").reindex(conditions)
+            y = g[m].to_numpy(float)
+            lo, hi = g[f"{m}_lo"].to_numpy(float), g[f"{m}_hi"].to_numpy(float)
+            err = _yerr(y, lo, hi)
+            ax.bar(np.arange(len(conditions)) + (k - (len(inits) - 1) / 2) * width, np.nan_to_num(y), width,
+                   yerr=err, capsize=2, color=colour(init, inits), label=init_name(init))
+        ax.set_xticks(np.arange(len(conditions)), conditions, rotation=15)
+        ax.set_ylabel(label)
+        if inits:
+            ax.legend(fontsize=7)
+        else:
+            _no_data(ax)
+    fig.suptitle(f"Per condition (label fraction {fraction}; mean and 95% interval over seeds)")
+    plots.save(fig, path)
+
+
+def plot_pretext(pretext_dir: Path, path: Path) -> bool:
+    from pipeline import plots
+
+    files = sorted(Path(pretext_dir).glob("*.csv"))
+    curves = [(f.stem, pd.read_csv(f)) for f in files]
+    curves = [(n, c) for n, c in curves if {"epoch", "val_loss"} <= set(c.columns)]
+    if not curves:
+        return False
+    fig, ax = plots.plt.subplots(figsize=(6, 3.5))
+    for name, c in curves:
+        ax.plot(c["epoch"], c["val_loss"], label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("pretext validation loss")
+    ax.legend(fontsize=8)
+    plots.save(fig, path)
+    return True
+
+
+# ------------------------------------------------------------------------------------------------ galleries
+
+
+def gallery_rows(predictions: pd.DataFrame, run: str, per_gallery: int = 12) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(highest-prob no-ball test patches, lowest-prob ball test patches) of ``run``."""
+    test = predictions[(predictions["run"] == run) & (predictions["split"] == "test")]
+    fp = test[test["label"] == 0].sort_values(["prob", "patch_id"], ascending=[False, True]).head(per_gallery)
+    fn = test[test["label"] == 1].sort_values(["prob", "patch_id"]).head(per_gallery)
+    return fp, fn
+
+
+def read_pixels(splits_dir: Path, patch_ids: list[str]) -> dict[str, np.ndarray]:
+    if not patch_ids:
+        return {}
+    path = Path(splits_dir) / "patches.parquet"
+    table = pq.read_table(path, columns=["patch_id", "size", "pixels"], filters=[("patch_id", "in", list(patch_ids))])
+    d = table.to_pydict()
+    return {p: np.frombuffer(px, np.uint8).reshape(s, s, 3) for p, s, px in zip(d["patch_id"], d["size"], d["pixels"])}
+
+
+def _circle(img: np.ndarray, xyr, rgb: tuple[int, int, int]) -> None:
+    x, y, r = (float(v) for v in xyr)
+    if not all(math.isfinite(v) for v in (x, y, r)):
+        return
+    side = img.shape[0]
+    cx, cy = x * side, y * side
+    rr = min(max(r * side, 1.0), 4.0 * side)
+    if abs(cx) > 8 * side or abs(cy) > 8 * side:
+        return
+    # shift=4: centre and radius in 1/16 pixels
+    cv2.circle(img, (int(round(cx * 16)), int(round(cy * 16))), int(round(rr * 16)), rgb, 1, cv2.LINE_AA, 4)
+
+
+def draw_patch(rgb: np.ndarray, true_xyr, pred_xyr, zoom: int = 4) -> np.ndarray:
+    """The patch upscaled ``zoom`` times (nearest), predicted circle red, true circle green."""
+    big = np.ascontiguousarray(cv2.resize(rgb, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST))
+    _circle(big, true_xyr, (0, 255, 0))
+    _circle(big, pred_xyr, (255, 0, 0))
+    return big
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"could not encode {path}")
+    with store.atomic_file(path) as f:
+        f.write(buf.tobytes())
+
+
+def write_gallery(rows: pd.DataFrame, pixels: dict[str, np.ndarray], folder: Path, prefix: str,
+                  zoom: int = 4) -> list[dict]:
+    """One PNG per patch in ``folder``; returns [{file, caption, patch_id}]."""
+    items = []
+    for k, r in enumerate(rows.itertuples(index=False)):
+        if r.patch_id not in pixels:
+            continue
+        img = draw_patch(pixels[r.patch_id], (r.x, r.y, r.r), (r.px, r.py, r.pr), zoom)
+        path = Path(folder) / f"{prefix}-{k:02d}.png"
+        _write_png(path, img)
+        items.append({"file": path, "patch_id": r.patch_id,
+                      "caption": f"p={float(r.prob):.3f} · {r.condition} · {r.kind}"})
+    return items
+
+
+def gallery_html(title: str, items: list[dict], base: Path, note: str) -> str:
+    out = [f"<h3>{_e(title)}</h3>", f"<p>{_e(note)}</p>"]
+    if not items:
+        out.append("<p>Not available.</p>")
+        return "\n".join(out)
+    out.append('<div class="gallery">')
+    for it in items:
+        src = _rel(it["file"], base)
+        out.append(f'<figure><img src="{_e(src)}" alt="{_e(it["patch_id"])}" title="{_e(it["patch_id"])}">'
+                   f"<figcaption>{_e(it['caption'])}</figcaption></figure>")
+    out.append("</div>")
+    return "\n".join(out)
+
+
+def _rel(path: Path, base: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
+
+
+# ------------------------------------------------------------------------------------------------- the page
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:1em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:.8em 0;font-size:.85em}th,td{border:1px solid #bbb;padding:3px 7px;
+text-align:right}th:first-child,td:first-child{text-align:left}caption{text-align:left;font-style:italic;
+padding:2px 0}img.plot{max-width:100%;border:1px solid #ddd;margin:.4em 0}.gallery{display:flex;flex-wrap:wrap;
+gap:8px}.gallery figure{margin:0;font-size:.75em;text-align:center}.gallery img{image-rendering:pixelated}
+.headline li{margin:.2em 0}"""
+
+
+def render_html(title: str, headline_lines: list[str], sections: list[Section], figures: list[tuple[str, Path]],
+                extra_html: list[str], base: Path) -> str:
+    body = [f"<h1>{_e(title)}</h1>", '<ul class="headline">'
+            + "".join(f"<li>{_e(line)}</li>" for line in headline_lines) + "</ul>"]
+    body += [section_html(s) for s in sections[:1]]
+    if figures:
+        body.append("<h2>Plots</h2>")
+        for caption, path in figures:
+            body.append(f'<figure><img class="plot" src="{_e(_rel(path, base))}" alt="{_e(caption)}">'
+                        f"<figcaption>{_e(caption)}</figcaption></figure>")
+    body += [section_html(s) for s in sections[1:]]
+    body += extra_html
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+def _load_json(path: Path | None) -> dict | None:
+    if path is None or not Path(path).is_file():
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+@dataclass
+class ReportResult:
+    markdown: Path
+    html: Path
+    figures: list[Path]
+    plot_data: list[Path]
+    gallery: list[Path]
+
+    def text(self) -> str:
+        return (f"report: {self.markdown}, {self.html} ({len(self.figures)} figures, {len(self.gallery)} gallery "
+                f"patches), plot data in {len(self.plot_data)} files")
+
+
+def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves_dir: Path | None,
+                 audit_json: Path | None, quality_json: Path | None, split_summary_json: Path | None,
+                 out_md: Path, plots_dir: Path, html_path: Path, figures_dir: Path | None = None,
+                 pretext_dir: Path | None = None, data_note: str | None = None, per_gallery: int = 12,
+                 zoom: int = 4) -> ReportResult:
+    """Write ``out_md``, the plot data in ``plots_dir``, PNG figures and gallery patches in
+    ``figures_dir`` (default ``<html dir>/figures``) and ``html_path``, which references them relatively.
+
+    ``curves_dir`` holds ``<init>-<seed>/<run>.csv`` (per-epoch curves of fine-tuning),
+    ``pretext_dir`` the pretext curves ``<task>.csv``; the audit / quality / split summary files
+    and the curves are optional (their sections say "not available").
+    """
+    results = _load_json(results_json)
+    if results is None:
+        raise FileNotFoundError(results_json)
+    preds = store.read_table(predictions, schema.PREDICTIONS)
+    html_path = Path(html_path)
+    figures_dir = Path(figures_dir) if figures_dir is not None else html_path.parent / "figures"
+    fractions = _fraction_keys(results)
+    top = fractions[-1] if fractions else "1"
+
+    sections = study_sections(results, data_note)
+    title = "Self-supervised ball detection: the paper's tables and ours"
+    md = to_markdown(title, [Section("Headline").ul(headline(results)), *sections])
+    with store.atomic_file(out_md, "w") as f:
+        f.write(md)
+
+    curves = load_curves(results, curves_dir, top)
+    eff = label_efficiency(results)
+    pr = pr_curves(preds, float(top))
+    cond = condition_table(results, top)
+    plot_data = write_plot_data(Path(plots_dir), curves, eff, pr, cond)
+
+    figures = [(f"Validation loss of every initialisation (label fraction {top}); the paper's Fig. 'comparison'",
+                figures_dir / "val_loss.png"),
+               ("Label efficiency: test F1 and mAP@0.70–0.95 vs labelled fraction",
+                figures_dir / "label_efficiency.png"),
+               (f"Precision–recall, pooled test predictions of the seeds (label fraction {top})",
+                figures_dir / "pr.png"),
+               (f"Per condition (label fraction {top})", figures_dir / "per_condition.png")]
+    plot_val_loss(curves, figures[0][1], top)
+    plot_label_efficiency(eff, figures[1][1])
+    plot_pr(pr, figures[2][1], top)
+    plot_conditions(cond, figures[3][1], top)
+    if pretext_dir is not None and plot_pretext(pretext_dir, figures_dir / "pretext.png"):
+        figures.append(("Pretext tasks: validation loss per epoch", figures_dir / "pretext.png"))
+
+    best = (results.get("best") or {}).get("run")
+    gallery_dir = figures_dir / "gallery"
+    for old in gallery_dir.glob("*.png") if gallery_dir.is_dir() else []:
+        old.unlink()
+    fp_items, fn_items = [], []
+    if best:
+        fp, fn = gallery_rows(preds, best, per_gallery)
+        pixels = read_pixels(splits_dir, list(fp["patch_id"]) + list(fn["patch_id"]))
+        fp_items = write_gallery(fp, pixels, gallery_dir, "fp", zoom)
+        fn_items = write_gallery(fn, pixels, gallery_dir, "fn", zoom)
+    base = html_path.parent
+    legend = f"{zoom}x nearest-neighbour upscale; red: predicted circle, green: true circle."
+    test = preds[(preds["run"] == best) & (preds["split"] == "test")] if best else preds.iloc[:0]
+    n_fp = int(((test["label"] == 0) & (test["prob"] >= 0.5)).sum())
+    n_fn = int(((test["label"] == 1) & (test["prob"] < 0.5)).sum())
+    fp_note = (f"{n_fp} of {int((test['label'] == 0).sum())} no-ball test patches are false positives (p ≥ 0.5); "
+               f"shown: the {len(fp_items)} with the highest p. {legend}")
+    fn_note = (f"{n_fn} of {int((test['label'] == 1).sum())} ball test patches are false negatives (p < 0.5); "
+               f"shown: the {len(fn_items)} with the lowest p. {legend}")
+    extra = [f"<h2>{_e(f'Worst errors of the best model ({best or chr(45)})')}</h2>",
+             gallery_html("False positives: no-ball test patches with the highest ball probability", fp_items, base,
+                          fp_note),
+             gallery_html("False negatives: ball test patches with the lowest ball probability", fn_items, base,
+                          fn_note)]
+    extra += [section_html(s) for s in stage_sections(_load_json(audit_json), _load_json(quality_json),
+                                                      _load_json(split_summary_json))]
+    page = render_html(title, headline(results), sections, figures, extra, base)
+    with store.atomic_file(html_path, "w") as f:
+        f.write(page)
+    return ReportResult(Path(out_md), html_path, [p for _, p in figures], plot_data,
+                        [it["file"] for it in fp_items + fn_items])
