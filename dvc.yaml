@@ -255,6 +255,44 @@ stages:
       - reports/index.html
       - reports/figures
 
+  export:
+    desc: The detector chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
+    cmd: python -m pipeline export --results metrics/results.json --out models/ball_detector.onnx --card models/model_card.md
+    deps:
+      - metrics/results.json
+      - models/finetuned
+      - pipeline/export.py
+      - pipeline/models
+    params:
+      - export
+    outs:
+      - models/ball_detector.onnx
+      - models/model_card.md
+
+  detect-demo:
+    desc: Full-frame detection with the exported model on the demo's test-split frames; overlays and full-frame AP
+    cmd: >-
+      python -m pipeline detect --model models/ball_detector.onnx --input data/frames
+      --manifest data/splits/manifest.csv --split test --labels data/labels/refined/labels.parquet
+      --out reports/detect/demo --draw --metrics reports/detect/metrics.json
+    deps:
+      - models/ball_detector.onnx
+      - data/frames
+      - data/splits
+      - data/labels/refined
+      - pipeline/detect.py
+      - pipeline/proposals.py
+      - pipeline/patches.py
+      - pipeline/metrics.py
+    params:
+      - detect
+      - patches.ball_share
+    outs:
+      - reports/detect/demo
+    metrics:
+      - reports/detect/metrics.json:
+          cache: false
+
 plots:
   - val_loss_by_init:
       template: linear

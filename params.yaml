@@ -119,3 +119,20 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   label_fractions: [0.1, 1.0]    # nested subsets of the train split (label efficiency)
   reg_weight: 1.0        # (x, y, r) L1 against the BCE
   train: {}              # overrides of the train section for fine-tuning, e.g. {epochs: 15}
+
+detect:                  # full-frame detection with the patch model
+  proposals: classical   # classical (blob + circle evidence on the field) or sliding (dense, slow baseline)
+  classical_scales: [0.75, 1.0, 1.5]   # window side x (2 r / patches.ball_share) around each blob
+  max_candidates: 48     # classical windows per frame (strongest blobs first)
+  sliding_scales: [0.05, 0.1, 0.2, 0.4]  # sliding window side / frame height (24..192 px at 480)
+  sliding_stride: 0.5    # step / side
+  score_threshold: 0.1   # kept in detections.parquet (low: AP integrates over scores)
+  draw_threshold: 0.5    # drawn on overlays
+  nms_iou: 0.3           # circle IoU; a circle holding another's centre is suppressed too
+  batch_size: 64
+  every_nth: 1           # logs / videos: every Nth upper frame (extract's rule; 20 = the frames store's ids)
+
+export:
+  opset: 17
+  torchscript: false     # also models/ball_detector.pt (torch.jit.trace)
+  tolerance: 1.0e-5      # ONNX Runtime vs PyTorch parity required at export

@@ -190,6 +190,35 @@ def _report(args: argparse.Namespace) -> None:
     print(result.text())
 
 
+def _detect(args: argparse.Namespace) -> None:
+    from pipeline.detect import DetectConfig, run_detect, split_frame_ids
+    from pipeline.patches import PatchesConfig
+
+    config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals,
+                          "score_threshold": args.score_threshold, "every_nth": args.every_nth})
+    ball_share = stage_config(PatchesConfig, args.params, "patches").ball_share
+    frame_ids = None
+    if args.split:
+        if not args.manifest:
+            raise PipelineError("detect --split needs --manifest (the split stage's manifest.csv)")
+        frame_ids = split_frame_ids(Path(args.manifest), args.split)
+    result = run_detect(Path(args.model), [Path(p) for p in args.input], Path(args.out), config,
+                        ball_share=ball_share, draw_overlays=args.draw, video=args.video,
+                        labels=Path(args.labels) if args.labels else None, frame_ids=frame_ids,
+                        metrics_path=Path(args.metrics) if args.metrics else None, fps=args.fps,
+                        progress=not args.quiet)
+    print(result.summary())
+
+
+def _export(args: argparse.Namespace) -> None:
+    from pipeline.export import ExportConfig, export
+
+    config = stage_config(ExportConfig, args.params, "export", {"opset": args.opset})
+    result = export(Path(args.results), Path(args.out), Path(args.card), config,
+                    Path(args.torchscript) if args.torchscript else None)
+    print(result.summary())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
@@ -363,6 +392,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", required=True, help="folder of plot data for dvc plots (metrics/plots)")
     p.add_argument("--html", required=True, help="the HTML report (reports/index.html); figures beside it")
     p.set_defaults(run=_report)
+
+    p = sub.add_parser("detect", help="full-frame ball detection with the patch model (+ overlays, full-frame AP)",
+                       description="Generate ball candidates on every frame (logs, videos, image folders or a "
+                                   "frames store), classify and regress them with the model in batches, merge "
+                                   "with NMS; write detections.parquet, frames.csv, summary.json, optional overlays.")
+    p.add_argument("--model", required=True, help="detector checkpoint (.pt) or exported model (.onnx)")
+    p.add_argument("--input", required=True, nargs="+", metavar="PATH",
+                   help="logs / videos / image folders / frames stores")
+    p.add_argument("--out", required=True, help="output folder (replaced atomically)")
+    p.add_argument("--proposals", choices=["classical", "sliding"], help="override detect.proposals")
+    p.add_argument("--score-threshold", type=float, help="override detect.score_threshold")
+    p.add_argument("--every-nth", type=int, help="override detect.every_nth (logs / videos)")
+    p.add_argument("--draw", action="store_true", help="write overlays/<frame id>.png (truth in cyan with --labels)")
+    p.add_argument("--video", action="store_true", help="write video/<source>_<camera>.mp4 (mp4v)")
+    p.add_argument("--fps", type=float, default=10.0, help="frame rate of --video (default: %(default)s)")
+    p.add_argument("--labels", help="labels Parquet (LABELS schema): full-frame AP@0.5 and mAP@0.70:0.95")
+    p.add_argument("--manifest", help="split manifest.csv, with --split: only that split's frames")
+    p.add_argument("--split", choices=["train", "val", "test"], help="only frames of this split (needs --manifest)")
+    p.add_argument("--metrics", help="also write the full-frame AP here (JSON, for dvc metrics)")
+    p.set_defaults(run=_detect)
+
+    p = sub.add_parser("export", help="the validation-chosen detector -> ONNX (+ model card, optional TorchScript)",
+                       description="Export the model that evaluate chose on validation loss (results.json best."
+                                   "checkpoint) to ONNX with a dynamic batch axis, check ONNX Runtime parity, "
+                                   "and write the model card.")
+    p.add_argument("--results", default="metrics/results.json", help="evaluate's results (default: %(default)s)")
+    p.add_argument("--out", default="models/ball_detector.onnx", help="ONNX file (default: %(default)s)")
+    p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
+    p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")
+    p.add_argument("--opset", type=int, help="override export.opset")
+    p.set_defaults(run=_export)
     return parser
 
 

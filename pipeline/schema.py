@@ -139,3 +139,24 @@ def safe_name(name: str) -> str:
 def frame_id(source: str, camera: str, frame_number: int) -> str:
     """The one definition of a frame's id; also the file stem when frames are exported."""
     return f"{safe_name(source)}_{safe_name(camera)}_{frame_number:06d}"
+
+# Full-frame detections of the ball detector (``pipeline.detect``): one row per detected ball.
+DETECTIONS = pa.schema(
+    [
+        ("frame_id", pa.string()),
+        ("source", pa.string()),
+        ("camera", pa.string()),
+        ("cx", pa.float32()),  # ball circle, frame pixels
+        ("cy", pa.float32()),
+        ("r", pa.float32()),
+        ("x1", pa.float32()),  # the circle's box clipped to the frame, pixels
+        ("y1", pa.float32()),
+        ("x2", pa.float32()),
+        ("y2", pa.float32()),
+        ("score", pa.float32()),  # ball probability of the window the circle came from
+        ("generator", pa.string()),  # candidate generator: classical / sliding
+        ("window_x", pa.float32()),  # that window in frame pixels: left, top, side
+        ("window_y", pa.float32()),
+        ("window_size", pa.float32()),
+    ]
+)

@@ -1,0 +1,150 @@
+"""Latency of the deployed ball detector, one CPU thread, one process.
+
+    python benchmarks/latency.py [--model models/ball_detector.onnx | --checkpoint CKPT] [--frames 24]
+
+Per-patch latency of the exported ONNX model in ONNX Runtime (intra_op = inter_op = 1 thread,
+graph optimisation ORT_ENABLE_ALL, and ORT_ENABLE_BASIC for comparison) at batch 1 and 16 (the
+number of candidates in a typical frame), beside the same model in eager PyTorch
+(torch.set_num_threads(1)) in the same run; then full-frame ``detect`` frames/s on 640x480
+simulated frames (``pipeline.simulate.render``, as benchmarks/prelabel.py) with both candidate
+generators. Target (issue 8): under 0.2 ms per patch at batch 16 on one thread.
+
+Without --model / --checkpoint the model is exported on the fly from a randomly initialised
+detector (same graph, same cost: latency does not depend on the weights). Each figure is the
+best of ``--repeat`` timed runs (the VM is noisy). With a GPU, eager PyTorch on CUDA is added.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
+
+from pipeline.detect import DetectConfig, OnnxScorer, detect_frames  # noqa: E402
+from pipeline.export import load_detector, onnx_bytes  # noqa: E402
+from pipeline.models import BallDetector, ModelConfig  # noqa: E402
+from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
+
+TARGET_MS = 0.2
+
+
+def best_per_call(run, calls: int, repeat: int) -> float:
+    """Seconds per call: the best of ``repeat`` timed loops of ``calls`` calls (after a warm-up)."""
+    for _ in range(max(3, calls // 10)):
+        run()
+    best = math.inf
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for _ in range(calls):
+            run()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+def session(path: str, level) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = level
+    return ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
+
+
+def frames_640(n: int) -> list[np.ndarray]:
+    out = []
+    per_env = max(1, math.ceil(n / len(ENVIRONMENTS)))
+    for env in ENVIRONMENTS:
+        for i, (upper, _) in enumerate(simulate_sequence(11, env, per_env * 10)):
+            if i % 10 == 0:
+                out.append(upper.rgb)
+    return out[:n]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--model", help="exported ONNX model (default: export one now)")
+    parser.add_argument("--checkpoint", help="detector checkpoint for the PyTorch side (and the export)")
+    parser.add_argument("--frames", type=int, default=24, help="640x480 frames for the detect figures")
+    parser.add_argument("--repeat", type=int, default=5, help="timed loops per figure; the fastest counts")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    if args.checkpoint:
+        detector = load_detector(args.checkpoint)
+    else:
+        torch.manual_seed(0)
+        detector = BallDetector(ModelConfig()).eval()
+    size = detector.config.patch_size
+    tmp = tempfile.TemporaryDirectory()
+    model = args.model
+    if model is None:
+        model = os.path.join(tmp.name, "ball_detector.onnx")
+        Path(model).write_bytes(onnx_bytes(detector))
+    sessions = {"ORT_ENABLE_ALL": session(model, ort.GraphOptimizationLevel.ORT_ENABLE_ALL),
+                "ORT_ENABLE_BASIC": session(model, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)}
+    rng = np.random.default_rng(0)
+    rows = []
+    for batch in (1, 16):
+        x = rng.uniform(0, 255, (batch, 3, size, size)).astype(np.float32)
+        calls = 2000 if batch == 1 else 300
+        for name, s in sessions.items():
+            t = best_per_call(lambda s=s, x=x: s.run(None, {"patch": x}), calls, args.repeat)
+            rows.append((f"onnxruntime {name}", batch, t))
+        xt = torch.from_numpy(x)
+        with torch.inference_mode():
+            t = best_per_call(lambda xt=xt: detector(xt), calls // 4, args.repeat)
+        rows.append(("pytorch eager", batch, t))
+        if torch.cuda.is_available():
+            gpu = detector.to("cuda")
+            xg = xt.to("cuda")
+
+            def run_gpu(gpu=gpu, xg=xg):
+                gpu(xg)
+                torch.cuda.synchronize()
+
+            with torch.inference_mode():
+                rows.append((f"pytorch eager {torch.cuda.get_device_name()}", batch,
+                             best_per_call(run_gpu, calls // 4, args.repeat)))
+            detector.to("cpu")
+    print(f"ball detector latency: {os.cpu_count()} CPU cores on this machine, 1 thread used "
+          f"(onnxruntime {ort.__version__}, torch {torch.__version__}); best of {args.repeat}")
+    print(f"{'backend':<34} {'batch':>5} {'ms/batch':>9} {'ms/patch':>9}")
+    for name, batch, t in rows:
+        mark = ""
+        if batch == 16 and name == "onnxruntime ORT_ENABLE_ALL":
+            mark = "  (target < 0.2: " + ("met)" if t * 1e3 / batch < TARGET_MS else "MISSED)")
+        print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}{mark}")
+
+    images = frames_640(args.frames)
+    metas = [{"frame_id": f"f{i}", "source": "bench", "camera": "upper"} for i in range(len(images))]
+    scorer = OnnxScorer(model, threads=1)
+    print(f"\nfull-frame detect on {len(images)} simulated 640x480 frames, ONNX Runtime, 1 thread "
+          "(candidates + crops + model + NMS; frames already decoded)")
+    print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9}")
+    for generator in ("classical", "sliding"):
+        config = DetectConfig(proposals=generator, batch_size=256 if generator == "sliding" else 64)
+        subset = images if generator == "classical" else images[: max(2, len(images) // 6)]
+        detect_frames(scorer, list(zip(metas, subset))[:1], config)  # warm-up
+        best, result = math.inf, None
+        for _ in range(min(args.repeat, 3)):
+            start = time.perf_counter()
+            result = detect_frames(scorer, zip(metas, subset), config)
+            best = min(best, time.perf_counter() - start)
+        n = len(subset)
+        print(f"{generator:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f}")
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,439 @@
+"""Full-frame ball detection with the patch model, and its evaluation against frame labels.
+
+Per frame: candidate windows (``pipeline.proposals``) -> each cut to S x S exactly as the patches
+stage cuts training patches (``patches._crop``) -> the model in batches (a PyTorch checkpoint or
+the exported ONNX model) -> per window a ball probability and a circle, mapped back to frame
+pixels (cx = window_x + x * side, ...) -> score threshold -> greedy NMS on circle IoU -> rows
+of ``schema.DETECTIONS``.
+
+Frames come from anything ``extract`` reads (logs, videos, image folders: the same readers and
+frame ids, nothing written) or from a frames store folder. :func:`frame_ap` scores detections
+against a labels table with the same COCO code as the patch metrics (``metrics.coco_ap`` with
+circle IoU, one image per frame). Unlike patch F1 it does not depend on how negatives were
+sampled, so it is the headline number for users.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from pipeline import logs, metrics, schema, store
+from pipeline.errors import InputError
+from pipeline.imaging import FrameError
+from pipeline.patches import _crop
+from pipeline.proposals import DetectConfig, make_generator
+
+__all__ = ["DetectConfig", "DetectResult", "OnnxScorer", "TorchScorer", "detect_frames", "frame_ap", "iter_frames",
+           "load_scorer", "run_detect", "split_frame_ids"]
+
+Frame = tuple[dict, np.ndarray]
+
+
+# ------------------------------------------------------------------------------ the model
+class TorchScorer:
+    """A BallDetector in eager PyTorch: uint8 patches (N, S, S, 3) -> (prob (N,), xyr (N, 3))."""
+
+    def __init__(self, detector):
+        import torch
+
+        self.torch = torch
+        self.detector = detector.eval()
+        self.patch_size = detector.config.patch_size
+
+    def __call__(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        torch = self.torch
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(patches)).permute(0, 3, 1, 2).float()
+            logits, xyr = self.detector(x)
+            return torch.sigmoid(logits).numpy().astype(np.float32), xyr.float().numpy()
+
+
+class OnnxScorer:
+    """The exported model (``pipeline.export``) in ONNX Runtime, same call as :class:`TorchScorer`."""
+
+    def __init__(self, path: str | Path, threads: int = 0):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
+            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        shape = self.session.get_inputs()[0].shape
+        self.patch_size = int(shape[2])
+
+    def __call__(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.ascontiguousarray(patches.transpose(0, 3, 1, 2), np.float32)
+        prob, xyr = self.session.run(["ball_prob", "xyr"], {"patch": x})
+        return prob, xyr
+
+
+def load_scorer(model: str | Path):
+    """A ``.onnx`` file -> :class:`OnnxScorer`; anything else is read as a pipeline checkpoint."""
+    model = Path(model)
+    if not model.is_file():
+        raise InputError(model, "no such model file (a checkpoint .pt or an exported .onnx)")
+    if model.suffix == ".onnx":
+        return OnnxScorer(model)
+    from pipeline.models import BallDetector, load_checkpoint, load_into_detector
+
+    ckpt = load_checkpoint(model)
+    detector = BallDetector(ckpt.config)
+    report = load_into_detector(detector, ckpt)
+    if report.missing or report.mismatched:
+        raise InputError(model, f"not a complete detector checkpoint ({report.summary()})")
+    return TorchScorer(detector)
+
+
+# ------------------------------------------------------------------------------ frames in
+def iter_frames(inputs: Iterable[str | Path], every_nth: int = 1, frame_ids: Iterable[str] | None = None,
+                problems: list[str] | None = None) -> Iterator[Frame]:
+    """(meta, rgb) of every frame of ``inputs``: frames store folders, or logs / videos / image
+    folders read as ``extract`` reads them (same frame ids, same every-Nth rule), without
+    writing a store. ``frame_ids``: only these (a store reads only them). Corrupt frames are
+    skipped, one line each appended to ``problems``."""
+    from pipeline.extract import EveryNth, discover
+    from pipeline.logs.base import ReadReport
+
+    wanted = None if frame_ids is None else set(frame_ids)
+    stores, others = [], []
+    for raw in inputs:
+        path = Path(raw)
+        (stores if (path / store.INDEX_FILE).is_file() else others).append(path)
+    for path in stores:
+        frames = store.FramesStore(path)
+        ids = None if wanted is None else [f for f in frames.index["frame_id"] if f in wanted]
+        yield from frames.frames(ids)
+    for source in discover(others) if others else []:
+        report = ReadReport()
+        info, images = source.reader.open(source.path, report)
+        select = EveryNth(every_nth)
+        try:
+            for number, image in enumerate(images):
+                if info.every_nth_applies and not select.keep(image.camera):
+                    continue
+                fid = schema.frame_id(source.name, image.camera, number)
+                if wanted is not None and fid not in wanted:
+                    continue
+                try:
+                    rgb = logs.decode(image.encoding, image.fetch(), image.width, image.height, image.step)
+                except FrameError as exc:
+                    if problems is not None:
+                        problems.append(f"{source.path}: frame {number}: {exc}")
+                    continue
+                yield ({"frame_id": fid, "source": schema.safe_name(source.name), "camera": image.camera,
+                        "frame_number": number, "timestamp_ns": image.timestamp_ns, "width": rgb.shape[1],
+                        "height": rgb.shape[0], "condition": info.condition, "original_name": image.name}, rgb)
+        finally:
+            getattr(images, "close", lambda: None)()
+        if problems is not None:
+            problems.extend(f"{source.path}: {p}" for p in [*report.problems, *report.skipped])
+
+
+def split_frame_ids(manifest: str | Path, split: str) -> set[str]:
+    """Frame ids of one split of a split stage's ``manifest.csv`` (its patches' frames)."""
+    manifest = Path(manifest)
+    try:
+        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
+    except (OSError, ValueError) as exc:
+        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+    ids = set(table.loc[table["split"] == split, "frame_id"])
+    if not ids:
+        raise InputError(manifest, f"no frames in split {split!r} (splits: {sorted(set(table['split']))})")
+    return ids
+
+
+# ------------------------------------------------------------------------------ detection
+def crop_windows(rgb: np.ndarray, windows: np.ndarray, size: int) -> np.ndarray:
+    """uint8 patches (K, size, size, 3) of the windows (K, 3: x0, y0, side), cut as patches does."""
+    out = np.empty((len(windows), size, size, 3), np.uint8)
+    for i, (x0, y0, side) in enumerate(np.asarray(windows, np.float64).tolist()):
+        out[i] = _crop(rgb, x0, y0, side, size)
+    return out
+
+
+def circle_nms(circles: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Greedy NMS: indices kept, highest score first (ties: lower index first). A circle is
+    dropped when its circle IoU with a kept one exceeds ``iou``, or when either one's centre lies
+    inside the other (two balls never overlap that much, but a window seeing part of a ball
+    predicts a small circle inside the ball's, whose IoU with it is only (r_small / r_big)^2)."""
+    order = np.lexsort((np.arange(len(scores)), -np.asarray(scores, np.float64)))
+    if len(order) == 0:
+        return order
+    c = np.asarray(circles, np.float64).reshape(-1, 3)[order]
+    ious = metrics.circle_iou(c, c)
+    inside = np.hypot(c[None, :, 0] - c[:, None, 0], c[None, :, 1] - c[:, None, 1]) < np.maximum(c[:, None, 2],
+                                                                                              c[None, :, 2])
+    ious = np.where(inside, np.inf, ious)
+    suppressed = np.zeros(len(order), bool)
+    keep = []
+    for k in range(len(order)):
+        if suppressed[k]:
+            continue
+        keep.append(order[k])
+        suppressed |= ious[k] > iou
+    return np.array(keep, np.int64)
+
+
+def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
+    """The detections of one frame as columns (cx, cy, r, score, window_x/y/size), best first."""
+    size = scorer.patch_size
+    windows = np.asarray(windows, np.float64).reshape(-1, 3)
+    probs, xyrs = [], []
+    for start in range(0, len(windows), config.batch_size):
+        prob, xyr = scorer(crop_windows(rgb, windows[start:start + config.batch_size], size))
+        probs.append(np.asarray(prob, np.float64).reshape(-1))
+        xyrs.append(np.asarray(xyr, np.float64).reshape(-1, 3))
+    prob = np.concatenate(probs) if probs else np.zeros(0)
+    xyr = np.concatenate(xyrs) if xyrs else np.zeros((0, 3))
+    side = windows[:, 2]
+    circles = np.stack([windows[:, 0] + xyr[:, 0] * side, windows[:, 1] + xyr[:, 1] * side, xyr[:, 2] * side], 1)
+    keep = np.flatnonzero(prob >= config.score_threshold)
+    keep = keep[circle_nms(circles[keep], prob[keep], config.nms_iou)]
+    return {"cx": circles[keep, 0], "cy": circles[keep, 1], "r": circles[keep, 2], "score": prob[keep],
+            "window_x": windows[keep, 0], "window_y": windows[keep, 1], "window_size": side[keep]}
+
+
+@dataclass
+class DetectResult:
+    detections: pd.DataFrame  # schema.DETECTIONS
+    frames: pd.DataFrame  # one row per frame: frame_id, source, camera, width, height, candidates, detections, ms
+    generator: str
+    problems: list[str] = field(default_factory=list)
+    metrics: dict | None = None  # frame_ap, when labels were given
+
+    def summary(self) -> str:
+        f = self.frames
+        lines = []
+        if self.metrics is not None:
+            m = self.metrics
+            lines.append(f"detect: full-frame ball AP@0.5 {_fmt(m['ap50'])}, mAP@0.70:0.95 {_fmt(m['map_70_95'])} "
+                         f"on {m['frames']} frames with {m['balls']} labelled balls")
+        seconds = f["seconds"].sum() if len(f) else 0.0
+        lines.append(f"detect: {len(f)} frames, {len(self.detections)} detections; {self.generator} proposals: "
+                     f"{f['candidates'].mean() if len(f) else 0:.1f} candidates per frame (min "
+                     f"{f['candidates'].min() if len(f) else 0}, max {f['candidates'].max() if len(f) else 0}); "
+                     f"{len(f) / seconds if seconds else 0:.1f} frames/s")
+        if self.problems:
+            lines.append(f"  {len(self.problems)} problems, e.g. {self.problems[0]}")
+        return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generator=None, ball_share: float = 0.5,
+                  on_frame: Callable[[dict, np.ndarray, pd.DataFrame], None] | None = None) -> DetectResult:
+    """Detections on every frame. ``scorer``: a BallDetector, :class:`TorchScorer`,
+    :class:`OnnxScorer` or any callable with ``patch_size``: uint8 (N, S, S, 3) -> (prob, xyr).
+    ``generator``: candidate windows per frame (default: the configured one). ``on_frame(meta,
+    rgb, detections of the frame)`` is called after each frame (overlays)."""
+    if not hasattr(scorer, "patch_size"):
+        scorer = TorchScorer(scorer)
+    generator = generator or make_generator(config, ball_share)
+    name = getattr(generator, "name", type(generator).__name__)
+    tables, rows = [], []
+    for meta, rgb in frames:
+        start = time.perf_counter()
+        height, width = rgb.shape[:2]
+        windows = generator(rgb)
+        found = detect_frame(scorer, rgb, windows, config)
+        seconds = time.perf_counter() - start
+        cx, cy, r = found["cx"], found["cy"], found["r"]
+        table = pd.DataFrame({
+            "frame_id": meta["frame_id"], "source": meta.get("source", ""), "camera": meta.get("camera", ""),
+            **{k: found[k] for k in ("cx", "cy", "r")},
+            "x1": np.clip(cx - r, 0, width), "y1": np.clip(cy - r, 0, height),
+            "x2": np.clip(cx + r, 0, width), "y2": np.clip(cy + r, 0, height), "score": found["score"],
+            "generator": name, **{k: found[k] for k in ("window_x", "window_y", "window_size")}},
+            columns=schema.DETECTIONS.names)
+        tables.append(table)
+        rows.append({"frame_id": meta["frame_id"], "source": meta.get("source", ""), "camera": meta.get("camera", ""),
+                     "width": width, "height": height, "candidates": len(windows), "detections": len(table),
+                     "seconds": seconds})
+        if on_frame is not None:
+            on_frame(meta, rgb, table)
+    detections = (pd.concat(tables, ignore_index=True) if tables
+                  else pd.DataFrame(columns=schema.DETECTIONS.names))
+    frames_table = pd.DataFrame(rows, columns=["frame_id", "source", "camera", "width", "height", "candidates",
+                                               "detections", "seconds"])
+    return DetectResult(detections, frames_table, name)
+
+
+# ------------------------------------------------------------------------------ evaluation
+def label_circles(labels: pd.DataFrame) -> pd.DataFrame:
+    """Ball rows of a LABELS table as frame_id, cx, cy, r (the box's inscribed circle where the
+    labels have no circle, as the patches stage does)."""
+    balls = labels.loc[labels["cls"] == "ball", ["frame_id", "x1", "y1", "x2", "y2", "cx", "cy", "r"]]
+    b = balls[["x1", "y1", "x2", "y2", "cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 7).copy()
+    no_circle = ~np.isfinite(b[:, 6])
+    b[no_circle, 4] = (b[no_circle, 0] + b[no_circle, 2]) / 2
+    b[no_circle, 5] = (b[no_circle, 1] + b[no_circle, 3]) / 2
+    b[no_circle, 6] = ((b[no_circle, 2] - b[no_circle, 0]) + (b[no_circle, 3] - b[no_circle, 1])) / 4
+    return pd.DataFrame({"frame_id": balls["frame_id"].astype(str).to_numpy(), "cx": b[:, 4], "cy": b[:, 5],
+                         "r": b[:, 6]})
+
+
+def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable[str] | None = None,
+             thresholds=metrics.MAP_THRESHOLDS, min_radius: float = 0.0) -> dict:
+    """Full-frame ball AP with circle IoU: COCO AP@0.5 and the mean over ``thresholds``
+    (0.70:0.05:0.95), one image per frame of ``frame_ids`` (default: every frame that has a
+    detection or a labelled ball; pass the frames actually processed, so that a labelled frame
+    without detections counts as missed and unprocessed frames do not). Labelled balls with
+    r < ``min_radius`` are left out. NaN APs when there is no labelled ball."""
+    truth = label_circles(labels)
+    truth = truth[truth["r"] >= min_radius]
+    det = detections[["frame_id", "cx", "cy", "r", "score"]]
+    if frame_ids is None:
+        ids = sorted(set(det["frame_id"]) | set(truth["frame_id"]))
+    else:
+        ids = sorted(set(frame_ids))
+    det_by = {k: g for k, g in det.groupby("frame_id", sort=False)}
+    tru_by = {k: g for k, g in truth.groupby("frame_id", sort=False)}
+    empty = pd.DataFrame(columns=["cx", "cy", "r", "score"])
+    per_det = [(d[["cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 3), d["score"].to_numpy(np.float64))
+               for d in (det_by.get(i, empty) for i in ids)]
+    per_tru = [tru_by[i][["cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 3) if i in tru_by else np.zeros((0, 3))
+               for i in ids]
+    thresholds = np.asarray(thresholds, np.float64).reshape(-1)
+    aps = metrics.coco_ap(per_det, per_tru, metrics.circle_iou, np.r_[0.5, thresholds]) if ids else \
+        np.full(len(thresholds) + 1, np.nan)
+    out = {"ap50": float(aps[0]), "map_70_95": float(np.mean(aps[1:])) if len(thresholds) else math.nan}
+    for t, ap in zip(thresholds, aps[1:]):
+        out[f"ap{int(round(t * 100)):02d}"] = float(ap)
+    out.update(frames=len(ids), balls=int(sum(len(t) for t in per_tru)),
+               detections=int(sum(len(s) for _, s in per_det)))
+    return out
+
+
+# ------------------------------------------------------------------------------ drawing
+DETECTION_COLOUR = (255, 64, 0)  # RGB: orange-red
+TRUTH_COLOUR = (0, 255, 255)  # RGB: cyan
+
+
+def draw(rgb: np.ndarray, detections: pd.DataFrame, truth: pd.DataFrame | None = None,
+         threshold: float = 0.5) -> np.ndarray:
+    """A copy of the frame with the truth circles (cyan, thin) and the detections at or above
+    ``threshold`` (orange, with their score), as RGB."""
+    out = np.ascontiguousarray(rgb, np.uint8).copy()
+    shift = 4  # sub-pixel drawing
+    one = 1 << shift
+    if truth is not None:
+        for cx, cy, r in truth[["cx", "cy", "r"]].to_numpy(np.float64):
+            cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), TRUTH_COLOUR, 1, cv2.LINE_AA, shift)
+    for cx, cy, r, s in detections[["cx", "cy", "r", "score"]].to_numpy(np.float64):
+        if s < threshold:
+            continue
+        cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), DETECTION_COLOUR, 2, cv2.LINE_AA, shift)
+        org = (int(max(0, cx - r)), int(max(10, cy - r - 3)))
+        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, DETECTION_COLOUR, 1, cv2.LINE_AA)
+    return out
+
+
+class _Drawer:
+    """Overlay PNGs (``overlays/<frame id>.png``) and, with ``video``, one MP4 per source and
+    camera (``video/<source>_<camera>.mp4``, mp4v; frame sizes differ between cameras)."""
+
+    def __init__(self, out: Path, truth: pd.DataFrame | None, threshold: float, pngs: bool, video: bool,
+                 fps: float = 10.0):
+        self.out, self.threshold, self.pngs, self.video, self.fps = out, threshold, pngs, video, fps
+        self.truth = None if truth is None else {k: g for k, g in truth.groupby("frame_id", sort=False)}
+        self.writers: dict[str, cv2.VideoWriter] = {}
+        if pngs:
+            (out / "overlays").mkdir(parents=True, exist_ok=True)
+        if video:
+            (out / "video").mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, meta: dict, rgb: np.ndarray, table: pd.DataFrame) -> None:
+        truth = None if self.truth is None else self.truth.get(meta["frame_id"], label_circles(pd.DataFrame(
+            columns=schema.LABELS.names)))
+        bgr = cv2.cvtColor(draw(rgb, table, truth, self.threshold), cv2.COLOR_RGB2BGR)
+        if self.pngs:
+            ok, buf = cv2.imencode(".png", bgr)
+            (self.out / "overlays" / f"{schema.safe_name(meta['frame_id'])}.png").write_bytes(buf.tobytes())
+        if self.video:
+            key = schema.safe_name(f"{meta.get('source', '')}_{meta.get('camera', '')}")
+            if key not in self.writers:
+                path = self.out / "video" / f"{key}.mp4"
+                self.writers[key] = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
+                                                    (bgr.shape[1], bgr.shape[0]))
+            self.writers[key].write(bgr)
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.release()
+
+
+def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, config: DetectConfig, *,
+               ball_share: float = 0.5, draw_overlays: bool = False, video: bool = False,
+               labels: str | Path | None = None, frame_ids: Iterable[str] | None = None,
+               metrics_path: str | Path | None = None, fps: float = 10.0, progress: bool = True) -> DetectResult:
+    """The ``detect`` command's core: ``out/detections.parquet`` (schema.DETECTIONS),
+    ``out/frames.csv`` (candidates and detections per frame), ``out/summary.json``; with
+    ``draw_overlays`` ``out/overlays/*.png``, with ``video`` ``out/video/*.mp4``; with ``labels``
+    (a LABELS table) the full-frame AP, in the summary and at ``metrics_path``. ``out`` is
+    replaced atomically."""
+    from tqdm import tqdm
+
+    scorer = load_scorer(model)
+    truth_table = None
+    if labels is not None:
+        truth_table = store.read_table(labels, schema.LABELS)
+    for p in inputs:
+        if not Path(p).exists():
+            raise InputError(p, "no such file or folder")
+    problems: list[str] = []
+    with store.atomic_dir(out) as tmp:
+        drawer = None
+        if draw_overlays or video:
+            drawer = _Drawer(tmp, None if truth_table is None else label_circles(truth_table), config.draw_threshold,
+                             draw_overlays, video, fps)
+        frames = tqdm(iter_frames(inputs, config.every_nth, frame_ids, problems), desc="detect", unit="frame",
+                      disable=None if progress else True)
+        try:
+            result = detect_frames(scorer, frames, config, ball_share=ball_share, on_frame=drawer)
+        finally:
+            if drawer is not None:
+                drawer.close()
+        if len(result.frames) == 0:
+            raise InputError(inputs[0], "no frames to detect on" + (" (none of the selected frame ids)"
+                                                                     if frame_ids is not None else ""))
+        result.problems = problems
+        if truth_table is not None:
+            result.metrics = frame_ap(result.detections, truth_table, result.frames["frame_id"])
+        store.write_table(tmp / "detections.parquet", result.detections, schema.DETECTIONS)
+        result.frames.to_csv(tmp / "frames.csv", index=False)
+        f = result.frames
+        summary = {"model": str(model), "inputs": [str(p) for p in inputs], "generator": result.generator,
+                   "frames": len(f), "detections": len(result.detections),
+                   "candidates_per_frame": {"mean": float(f["candidates"].mean()), "min": int(f["candidates"].min()),
+                                            "max": int(f["candidates"].max())},
+                   "frames_per_second": float(len(f) / f["seconds"].sum()) if f["seconds"].sum() else None,
+                   "config": dict(config.__dict__), "problems": problems[:100]}
+        if result.metrics is not None:
+            summary = {"full_frame": result.metrics, **summary}
+        store.write_json(tmp / "summary.json", _finite(summary))
+    if metrics_path is not None and result.metrics is not None:
+        store.write_json(metrics_path, _finite({"full_frame": result.metrics, "generator": result.generator,
+                                                "frames": len(result.frames),
+                                                "candidates_per_frame": summary["candidates_per_frame"]}))
+    return result
+
+
+def _finite(value):
+    from pipeline.evaluate import _finite as finite
+
+    return finite(value)

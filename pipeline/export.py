@@ -1,0 +1,280 @@
+"""Stage ``export``: the chosen detector -> ``models/ball_detector.onnx`` + ``models/model_card.md``.
+
+The model is the one the evaluate stage chose on the validation loss (``results["best"]
+["checkpoint"]`` of ``metrics/results.json``), never one chosen by test. The ONNX contract,
+pinned by tests/test_export.py:
+
+    input  patch      float32 [N, 3, S, S]  RGB, 0..255 (the model normalises itself)
+    output ball_prob  float32 [N]           P(ball), after the sigmoid
+    output xyr        float32 [N, 3]        ball centre x, y and radius as fractions of the patch side
+
+N is a dynamic axis. Exported with the TorchScript-based exporter (``dynamo=False``): the model
+is static (no control flow), that exporter needs no extra package (torch 2.13's default,
+``torch.export``-based one needs ``onnxscript``) and gives a clean graph of Conv / GroupNorm
+(as InstanceNormalization) / Gemm ops; channels_last and addcmul in the PyTorch model leave no
+trace in it (no Transpose; addcmul is one Mul + Add), constants are folded. Before the file
+is published, ONNX Runtime must match PyTorch to ``tolerance`` on random patches.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from pipeline import store
+from pipeline.errors import InputError
+from pipeline.models import BallDetector, load_checkpoint, load_into_detector
+
+INPUT = "patch"
+OUTPUTS = ("ball_prob", "xyr")
+BATCH = "N"
+
+
+@dataclass
+class ExportConfig:
+    """``export`` section of params.yaml."""
+
+    opset: int = 17  # ONNX opset (>= 17)
+    torchscript: bool = False  # also write models/ball_detector.pt (torch.jit.trace)
+    tolerance: float = 1e-5  # ONNX Runtime vs PyTorch, max abs difference on random patches
+
+    def validate(self) -> list[str]:
+        problems = []
+        if not 17 <= self.opset <= 23:
+            problems.append(f"opset: must be in 17..23, got {self.opset}")
+        if not 0 < self.tolerance < 1:
+            problems.append(f"tolerance: must be in (0, 1), got {self.tolerance}")
+        return problems
+
+
+class Deployed(nn.Module):
+    """The detector as deployed: raw RGB patches -> (P(ball) [N], xyr [N, 3])."""
+
+    def __init__(self, detector: BallDetector):
+        super().__init__()
+        self.detector = detector.eval()
+
+    def forward(self, patch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits, xyr = self.detector(patch)
+        return torch.sigmoid(logits), xyr
+
+
+def best_checkpoint(results_json: str | Path) -> tuple[Path, dict]:
+    """(checkpoint path, results) of the model the evaluate stage chose on validation."""
+    results_json = Path(results_json)
+    if not results_json.is_file():
+        raise InputError(results_json, "no such results file; run the evaluate stage (dvc repro evaluate)")
+    try:
+        results = json.loads(results_json.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(results_json, f"not valid JSON ({exc})") from None
+    best = results.get("best") if isinstance(results, dict) else None
+    if not isinstance(best, dict) or not best.get("checkpoint"):
+        raise InputError(results_json, "has no best.checkpoint (the model chosen on validation); "
+                                       "is this the evaluate stage's results.json?")
+    path = Path(best["checkpoint"])
+    if not path.is_absolute() and not path.is_file() and (results_json.parent.parent / path).is_file():
+        path = results_json.parent.parent / path  # relative to the project root the file lives in
+    if not path.is_file():
+        raise InputError(path, f"the best checkpoint named in {results_json} does not exist")
+    return path, results
+
+
+def load_detector(checkpoint: str | Path) -> BallDetector:
+    ckpt = load_checkpoint(checkpoint)
+    detector = BallDetector(ckpt.config)
+    report = load_into_detector(detector, ckpt)
+    if report.missing or report.mismatched:
+        raise InputError(checkpoint, f"not a complete detector checkpoint ({report.summary()})")
+    return detector.eval()
+
+
+def onnx_bytes(detector: BallDetector, opset: int = 17, metadata: dict | None = None) -> bytes:
+    """The serialised ONNX model of ``detector`` under the contract above."""
+    import onnx
+
+    size = detector.config.patch_size
+    example = torch.rand(2, 3, size, size) * 255
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(Deployed(detector), (example,), buf, input_names=[INPUT], output_names=list(OUTPUTS),
+                          dynamic_axes={INPUT: {0: BATCH}, OUTPUTS[0]: {0: BATCH}, OUTPUTS[1]: {0: BATCH}},
+                          opset_version=opset, do_constant_folding=True, dynamo=False)
+    model = onnx.load_from_string(buf.getvalue())
+    model.producer_name = "ssl-ball-pipeline"
+    model.doc_string = ("Ball detector: patch float32 [N,3,S,S] RGB 0..255 -> ball_prob float32 [N], "
+                        "xyr float32 [N,3] (centre x, y, radius as fractions of the patch side)")
+    for key, value in {"patch_size": str(size), **(metadata or {})}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, str(value)
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def ort_session(model: str | Path | bytes, threads: int = 1):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def parity(detector: BallDetector, session, patches: np.ndarray) -> float:
+    """Max abs difference of both outputs, ONNX Runtime vs PyTorch, on float patches [N, 3, S, S]."""
+    patches = np.ascontiguousarray(patches, np.float32)
+    with torch.inference_mode():
+        prob, xyr = Deployed(detector)(torch.from_numpy(patches))
+    o_prob, o_xyr = session.run(list(OUTPUTS), {INPUT: patches})
+    return float(max(np.abs(o_prob - prob.numpy()).max(initial=0), np.abs(o_xyr - xyr.numpy()).max(initial=0)))
+
+
+@dataclass
+class ExportResult:
+    checkpoint: Path
+    onnx: Path
+    card: Path
+    torchscript: Path | None
+    max_diff: float
+    onnx_bytes: int
+
+    def summary(self) -> str:
+        ts = f", TorchScript {self.torchscript}" if self.torchscript else ""
+        return (f"export: {self.checkpoint} -> {self.onnx} ({self.onnx_bytes / 1024:.0f} KiB; ONNX Runtime vs PyTorch "
+                f"max |diff| {self.max_diff:.2e}), card {self.card}{ts}")
+
+
+def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Path, config: ExportConfig,
+           torchscript_path: str | Path | None = None, seed: int = 0) -> ExportResult:
+    """Export the validation-chosen detector; every output is written atomically, the ONNX file
+    only after it passed the parity check."""
+    checkpoint, results = best_checkpoint(results_json)
+    detector = load_detector(checkpoint)
+    best = results["best"]
+    data = onnx_bytes(detector, config.opset, {"checkpoint": str(checkpoint), "run": best.get("run", ""),
+                                                "init": best.get("init", ""), "chosen_by": best.get("chosen_by", "")})
+    size = detector.config.patch_size
+    rng = np.random.default_rng(seed)
+    patches = rng.uniform(0, 255, (32, 3, size, size)).astype(np.float32)
+    diff = parity(detector, ort_session(data), patches)
+    if not diff <= config.tolerance:
+        raise RuntimeError(f"ONNX Runtime differs from PyTorch by {diff:.3g} > {config.tolerance:g}; not exported")
+    with store.atomic_file(onnx_path) as f:
+        f.write(data)
+    ts = None
+    if config.torchscript:
+        ts = Path(torchscript_path or Path(onnx_path).with_suffix(".pt"))
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # TorchScript's deprecation notices
+            traced = torch.jit.trace(Deployed(detector), torch.from_numpy(patches[:2]))
+            with store.atomic_file(ts) as f:
+                torch.jit.save(traced, f)
+    card = model_card(checkpoint, results, detector, Path(onnx_path), diff, config, ts)
+    with store.atomic_file(card_path, "w") as f:
+        f.write(card)
+    return ExportResult(checkpoint, Path(onnx_path), Path(card_path), ts, diff, len(data))
+
+
+def _num(v, digits: int = 3) -> str:
+    if isinstance(v, dict):
+        v = v.get("mean")
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
+
+
+def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_path: Path, diff: float,
+               config: ExportConfig, torchscript: Path | None = None, full_frame: dict | None = None) -> str:
+    """The model card (Markdown): what the model is, what it was trained on, how well it does,
+    its input / output contract and how to run it."""
+    from pipeline.models import count_parameters
+
+    cfg = detector.config
+    best = results.get("best", {})
+    run = next((r for r in results.get("runs", []) if r.get("run") == best.get("run")), {})
+    protocol = results.get("protocol", {})
+    test = run.get("test", {})
+    s = cfg.patch_size
+    lines = [
+        "# Ball detector (SPL, NAO camera patches)", "",
+        f"Exported from `{checkpoint}` (run `{best.get('run', '?')}`, initialisation `{best.get('init', '?')}`), "
+        f"chosen by {best.get('chosen_by', 'validation loss')} (validation loss {_num(best.get('val_loss'), 4)}); "
+        "never by test.", "",
+        f"{count_parameters(detector):,} parameters: a depthwise-separable feature extractor "
+        f"(channels {list(cfg.channels)}, {cfg.backbone_layers} residual layers, {cfg.norm} norm) and two heads "
+        "(ball / no ball; ball centre and radius).", "",
+        "## Training data", "",
+        f"- fine-tuned on {run.get('train_patches', '?')} training patches ({s}x{s}) of the demo's simulated "
+        "NAO logs (four conditions: indoor, outdoor sun, dusk, white balance), cut around refined labels, with "
+        "random and hard (ball-like blob) negatives; train / val / test split by whole logs",
+        f"- best epoch {run.get('best_epoch', '?')}; label fraction {run.get('fraction', '?')}",
+        f"- test set: {protocol.get('test_patches', '?')} patches, {protocol.get('balls', '?')} balls, "
+        f"{protocol.get('random_negatives', '?')} random + {protocol.get('hard_negatives', '?')} hard negatives "
+        f"({_num(protocol.get('negatives_per_ball'), 2)} negatives per ball)", "",
+        "## Metrics", "",
+    ]
+    if full_frame:
+        lines += ["Full-frame (one image per frame, circle IoU; independent of how negatives are sampled):", "",
+                  "| AP@0.5 | mAP@0.70:0.95 | frames | balls |", "|---|---|---|---|",
+                  f"| {_num(full_frame.get('ap50'))} | {_num(full_frame.get('map_70_95'))} | "
+                  f"{full_frame.get('frames', '?')} | {full_frame.get('balls', '?')} |", ""]
+    else:
+        lines += ["Full-frame AP: run `python -m pipeline detect ... --labels` (below); the patch metrics below "
+                  "depend on how the test negatives were sampled.", ""]
+    lines += ["Patch level, this model on the test split (from `metrics/results.json`):", "",
+              "| F1 | precision | recall | accuracy | circle IoU | AP@0.5 | mAP@0.70:0.95 | F1 (hard negatives only) |",
+              "|---|---|---|---|---|---|---|---|",
+              f"| {_num(test.get('f1'))} | {_num(test.get('precision'))} | {_num(test.get('recall'))} | "
+              f"{_num(test.get('accuracy'))} | {_num(test.get('iou'))} | {_num(test.get('ap50'))} | "
+              f"{_num(test.get('map_70_95'))} | {_num(test.get('hard_negatives', {}).get('f1'))} |", ""]
+    summary = results.get("summary", {})
+    if summary:
+        lines += ["Study (mean over seeds, test split):", "", "| label fraction | init | F1 | mAP@0.70:0.95 | n |",
+                  "|---|---|---|---|---|"]
+        for fraction, inits in summary.items():
+            for init, m in inits.items():
+                lines.append(f"| {fraction} | {init} | {_num(m.get('f1'))} | {_num(m.get('map_70_95'))} | "
+                             f"{m.get('f1', {}).get('n', '?')} |")
+        lines.append("")
+    lines += [
+        "## Input format and ONNX contract", "",
+        f"File `{onnx_path.name}` (opset {config.opset}, batch axis `N` dynamic):", "",
+        "| name | dtype | shape | meaning |", "|---|---|---|---|",
+        f"| input `patch` | float32 | [N, 3, {s}, {s}] | RGB (not BGR), values 0..255, not normalised: the model "
+        "subtracts its own mean / std |",
+        "| output `ball_prob` | float32 | [N] | probability of a ball (sigmoid applied) |",
+        "| output `xyr` | float32 | [N, 3] | ball centre x, y and radius r as fractions of the patch side "
+        "(0 = left / top edge) |", "",
+        f"A patch is a square window (x0, y0, side) of the camera frame resized to {s}x{s} (INTER_AREA when "
+        "shrinking, bilinear when enlarging, edge pixels replicated outside the frame), with the ball's diameter "
+        "about half the side. The ball in frame pixels: cx = x0 + x * side, cy = y0 + y * side, r = r * side.", "",
+        f"ONNX Runtime matched PyTorch to {diff:.1e} (max abs difference) at export; tests pin the contract and "
+        "parity to 1e-5.", "",
+        "## How to run it", "",
+        "ONNX Runtime (one thread, as on the robot):", "",
+        "```python",
+        "import numpy as np, onnxruntime as ort",
+        "opts = ort.SessionOptions(); opts.intra_op_num_threads = 1; opts.inter_op_num_threads = 1",
+        f"session = ort.InferenceSession('{onnx_path}', opts, providers=['CPUExecutionProvider'])",
+        f"patches = np.zeros((16, 3, {s}, {s}), np.float32)  # RGB 0..255",
+        "ball_prob, xyr = session.run(['ball_prob', 'xyr'], {'patch': patches})",
+        "```", "",
+        "Whole frames, with the pipeline's candidate generators (classical or sliding window), batching and NMS:",
+        "", "```sh",
+        f"python -m pipeline detect --model {onnx_path} --input data/frames --out /tmp/detect --draw",
+        "```", "",
+        "The `--model` of `detect` is this ONNX file or the PyTorch checkpoint; `--labels` (a labels Parquet "
+        "table) adds full-frame AP@0.5 and mAP@0.70:0.95 with circle IoU.",
+    ]
+    if torchscript is not None:
+        lines += ["", f"TorchScript: `torch.jit.load('{torchscript}')(patch)` -> (ball_prob, xyr), same contract."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,206 @@
+"""Ball candidates for full-frame detection: square windows (x0, y0, side) in frame pixels.
+
+Two generators behind one interface (``generator(rgb) -> (K, 3) float64 windows``, with a
+``name``), both built by :func:`make_generator` from the ``detect`` params:
+
+* ``classical``: where a ball can be. The field colour is fitted per frame exactly as the
+  classical labeller does (``pipeline.labelers.classical``: chromaticity histogram, field mask,
+  convex hull of the field); candidates are (1) centres of non-field blobs on the field with
+  circle evidence (local maxima of the distance transform, i.e. inscribed circles) next to dark
+  pixels (the ball's black patches), (2) scale-normalised LoG blobs (``patches.hard_candidates``,
+  dark or white spots) on the field, (3) the remaining inscribed-circle maxima. Each blob of
+  radius r gives windows of side ``2 r / ball_share x m`` for every m in ``classical_scales``
+  (multi-scale: the blob radius is only an estimate), placed exactly as the patches stage
+  places a positive around a ball. Without a field (no green found) the LoG blobs of the whole
+  frame are used. At most ``max_candidates`` windows per frame, strongest blobs first.
+* ``sliding``: a dense multi-scale grid, window sides ``sliding_scales`` x frame height, step
+  ``sliding_stride`` x side, the last row / column aligned to the frame edge. No cap (a cap
+  would drop the bottom of the image); this is the recall baseline, slow by construction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pipeline.labelers.classical import ClassicalConfig, _chroma, _fit_field
+from pipeline.patches import CENTRE_MARGIN, _window_inside, hard_candidates
+
+GENERATORS = ("classical", "sliding")
+MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
+
+
+@dataclass
+class DetectConfig:
+    """``detect`` section of params.yaml (full-frame detection with the patch model)."""
+
+    proposals: str = "classical"  # candidate generator: classical or sliding
+    classical_scales: list[float] = field(default_factory=lambda: [0.75, 1.0, 1.5])  # window side x blob size
+    max_candidates: int = 48  # classical windows per frame at most (strongest blobs first)
+    sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
+    sliding_stride: float = 0.5  # sliding window step / side
+    score_threshold: float = 0.1  # detections kept in the table (low: AP integrates over scores)
+    draw_threshold: float = 0.5  # detections drawn on overlays
+    nms_iou: float = 0.3  # circle IoU above which the weaker of two detections is dropped
+    batch_size: int = 64  # patches per model call
+    every_nth: int = 1  # logs / videos: every Nth upper image (and the lower after it), as extract does
+
+    def validate(self) -> list[str]:
+        problems = []
+        if self.proposals not in GENERATORS:
+            problems.append(f"proposals: must be one of {list(GENERATORS)}, got {self.proposals!r}")
+        if not self.classical_scales or min(self.classical_scales) <= 0:
+            problems.append(f"classical_scales: must be positive numbers, got {self.classical_scales}")
+        if self.max_candidates < 1:
+            problems.append(f"max_candidates: must be >= 1, got {self.max_candidates}")
+        if not self.sliding_scales or not all(0 < s <= 1 for s in self.sliding_scales):
+            problems.append(f"sliding_scales: must be in (0, 1] (of the frame height), got {self.sliding_scales}")
+        if not 0 < self.sliding_stride <= 1:
+            problems.append(f"sliding_stride: must be in (0, 1], got {self.sliding_stride}")
+        for name in ("score_threshold", "draw_threshold"):
+            if not 0 <= getattr(self, name) <= 1:
+                problems.append(f"{name}: must be in 0..1, got {getattr(self, name)}")
+        if not 0 < self.nms_iou <= 1:
+            problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
+        if self.batch_size < 1:
+            problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.every_nth < 1:
+            problems.append(f"every_nth: must be >= 1, got {self.every_nth}")
+        return problems
+
+
+def ball_window(cx: float, cy: float, side: float, width: int, height: int) -> tuple[float, float]:
+    """Top-left of the window of ``side`` around a ball at (cx, cy), placed as the patches stage
+    places a positive: inside the frame where it fits, but never so far that the centre leaves
+    the window's inner margin (a ball at the border gets a window reaching past it)."""
+    x0, y0 = _window_inside(cx, cy, side, width, height)
+    margin = CENTRE_MARGIN * side
+    return min(max(x0, cx + margin - side), cx - margin), min(max(y0, cy + margin - side), cy - margin)
+
+
+def blob_windows(blobs: np.ndarray, width: int, height: int, scales, ball_share: float,
+                 limit: int | None = None) -> np.ndarray:
+    """Windows (K, 3) for blobs (N, 3: cx, cy, r), ``len(scales)`` per blob, blob order kept."""
+    out = []
+    max_side = float(max(width, height))
+    for cx, cy, r in np.asarray(blobs, np.float64).reshape(-1, 3).tolist():
+        for m in scales:
+            side = min(max(2.0 * max(r, 1.0) / ball_share * m, MIN_SIDE), max_side)
+            out.append((*ball_window(cx, cy, side, width, height), side))
+            if limit is not None and len(out) >= limit:
+                return np.array(out, np.float64)
+    return np.array(out, np.float64).reshape(-1, 3)
+
+
+class ClassicalProposals:
+    """Blob and circle evidence on the field (see the module docstring)."""
+
+    name = "classical"
+
+    def __init__(self, scales=(0.75, 1.0, 1.5), max_candidates: int = 48, ball_share: float = 0.5,
+                 classical: ClassicalConfig | None = None):
+        self.scales = [float(s) for s in scales]
+        self.max_candidates = max_candidates
+        self.ball_share = ball_share
+        self.cfg = classical or ClassicalConfig()
+
+    def blobs(self, rgb: np.ndarray) -> np.ndarray:
+        """Candidate balls (N, 3: cx, cy, r in frame pixels), strongest evidence first."""
+        cfg = self.cfg
+        height, width = rgb.shape[:2]
+        n_blobs = max(1, math.ceil(self.max_candidates / len(self.scales)))
+        log_blobs = hard_candidates(rgb, limit=4 * n_blobs)
+        scale = max(1.0, width / cfg.work_width)
+        w, h = max(8, int(round(width / scale))), max(8, int(round(height / scale)))
+        small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), (w, h), interpolation=cv2.INTER_AREA)
+        sx, sy = width / w, height / h
+        s, r, g = _chroma(small)
+        fitted = _fit_field(s, r, g, cfg)
+        if not fitted.ok:
+            return log_blobs[:n_blobs]
+        fmask = fitted.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
+        fclean = cv2.morphologyEx(fmask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(fclean, connectivity=4)
+        big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= 0.02 * w * h]
+        if not big:
+            return log_blobs[:n_blobs]
+        pts = np.column_stack(np.nonzero(np.isin(lab, big)))[:, ::-1].astype(np.int32)
+        region = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(region, cv2.convexHull(pts), 1)
+        region = cv2.dilate(region, np.ones((3, 3), np.uint8))
+        nonfield = ((1 - fmask) & region).astype(np.uint8)
+        dark = ((s < cfg.ball_dark_ratio * fitted.bright) & (nonfield > 0)).astype(np.uint8)
+        # Circle evidence: inscribed circles of the non-field blobs (distance-transform maxima).
+        dt = cv2.distanceTransform(nonfield, cv2.DIST_L2, 3)
+        peak = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt >= 0.8)
+        ys, xs = np.nonzero(peak)
+        vals = dt[ys, xs]
+        sc = (sx + sy) / 2
+        near_dark = cv2.dilate(dark, np.ones((3, 3), np.uint8))[ys, xs] > 0
+        order = np.lexsort((-vals, ~near_dark))  # dark evidence first, then larger circles
+        circles = np.stack([(xs + 0.5) * sx, (ys + 0.5) * sy, vals * sc], 1)[order]
+        circles = circles[circles[:, 2] <= 1.3 * cfg.max_ball_radius]
+        with_dark = near_dark[order][: len(circles)]
+        # LoG blobs (dark or white spots) on the field only.
+        lx = np.clip((log_blobs[:, 0] / sx).astype(int), 0, w - 1)
+        ly = np.clip((log_blobs[:, 1] / sy).astype(int), 0, h - 1)
+        on_field = log_blobs[region[ly, lx] > 0]
+        ranked = np.concatenate([circles[with_dark], on_field, circles[~with_dark]])
+        kept: list[tuple[float, float, float]] = []
+        for cx, cy, rr in ranked.tolist():
+            if any((cx - a) ** 2 + (cy - b) ** 2 < (0.7 * max(rr, c)) ** 2 for a, b, c in kept):
+                continue
+            kept.append((cx, cy, rr))
+            if len(kept) >= n_blobs:
+                break
+        return np.array(kept, np.float64).reshape(-1, 3)
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        height, width = rgb.shape[:2]
+        return blob_windows(self.blobs(rgb), width, height, self.scales, self.ball_share, self.max_candidates)
+
+
+class SlidingProposals:
+    """Dense multi-scale sliding window (see the module docstring)."""
+
+    name = "sliding"
+
+    def __init__(self, scales=(0.05, 0.1, 0.2, 0.4), stride: float = 0.5):
+        self.scales = [float(s) for s in scales]
+        self.stride = float(stride)
+        self._cache: dict[tuple[int, int], np.ndarray] = {}
+
+    @staticmethod
+    def _starts(length: int, side: float, step: float) -> np.ndarray:
+        last = max(length - side, 0.0)
+        starts = np.arange(0.0, last + 1e-9, step)
+        if last - starts[-1] > 1e-9:
+            starts = np.append(starts, last)
+        return starts
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        height, width = rgb.shape[:2]
+        key = (width, height)
+        if key not in self._cache:  # the grid depends on the frame size only
+            out = []
+            for s in self.scales:
+                side = max(round(s * height), MIN_SIDE)
+                step = max(1.0, round(side * self.stride))
+                xs, ys = self._starts(width, side, step), self._starts(height, side, step)
+                gx, gy = np.meshgrid(xs, ys)
+                out.append(np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, float(side))], 1))
+            self._cache[key] = np.concatenate(out).astype(np.float64)
+        return self._cache[key].copy()
+
+
+def make_generator(config: DetectConfig, ball_share: float = 0.5):
+    """The configured candidate generator; ``ball_share``: ``patches.ball_share`` (the ball's
+    diameter over the window side that the model was trained on)."""
+    if config.proposals == "classical":
+        return ClassicalProposals(config.classical_scales, config.max_candidates, ball_share)
+    if config.proposals == "sliding":
+        return SlidingProposals(config.sliding_scales, config.sliding_stride)
+    raise ValueError(f"unknown proposal generator {config.proposals!r}; expected one of {GENERATORS}")

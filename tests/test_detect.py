@@ -1,0 +1,322 @@
+"""Full-frame detection: candidate generators, window geometry, detect on frames with a ball at a
+known place, NMS, full-frame AP against hand-computed values, the command's outputs, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from pipeline import schema, store
+from pipeline.detect import (
+    DetectConfig,
+    TorchScorer,
+    circle_nms,
+    crop_windows,
+    detect_frame,
+    detect_frames,
+    frame_ap,
+    iter_frames,
+    load_scorer,
+    run_detect,
+    split_frame_ids,
+)
+from pipeline.errors import InputError
+from pipeline.metrics import circle_iou
+from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
+from pipeline.models.task import DetectionTask
+from pipeline.params import build
+from pipeline.patches import _crop
+from pipeline.proposals import ClassicalProposals, SlidingProposals, ball_window, make_generator
+
+BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _draw_ball(img: np.ndarray, cx: float, cy: float, r: float) -> None:
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    d2 = (xx - cx) ** 2 + (yy - cy) ** 2
+    img[d2 < r * r] = 235
+    img[d2 < (r / 3) ** 2] = 25  # the black patch in the middle
+
+
+def make_frame(seed: int = 0, ball=BALL, size=(320, 240)) -> np.ndarray:
+    """A field frame: noisy green carpet, a white line, and the ball (white disc, dark centre)."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    img = np.zeros((h, w, 3), np.float32) + np.array([40, 140, 50])
+    img[:, 60:64] = 230  # a field line
+    if ball is not None:
+        _draw_ball(img, *ball)
+    img += rng.normal(0, 5, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _training_patches(n: int, rng: np.random.Generator, size: int = 32):
+    """Balls (at patches' share and offset jitter) and no-balls (plain, a line, a half line)."""
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    images, labels, xyr = [], [], []
+    for i in range(n):
+        img = np.zeros((size, size, 3), np.float32) + np.array([40, 140, 50]) * rng.uniform(0.8, 1.2)
+        if i % 2:
+            rr = size * 0.25 * rng.uniform(0.7, 1.3)
+            cx, cy = size / 2 + rng.uniform(-0.2, 0.2, 2) * size
+            d2 = (xx - cx) ** 2 + (yy - cy) ** 2
+            img[d2 < rr * rr] = 235
+            img[d2 < (rr / 3) ** 2] = 25
+            labels.append(1)
+            xyr.append((cx / size, cy / size, rr / size))
+        else:
+            if i % 4 == 0:
+                col = int(rng.integers(0, size - 4))
+                img[:, col:col + int(rng.integers(2, 8))] = 230
+            labels.append(0)
+            xyr.append((np.nan, np.nan, np.nan))
+        img += rng.normal(0, 5, img.shape)
+        images.append(np.clip(img, 0, 255).astype(np.uint8))
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float()
+    return x, {"label": torch.tensor(labels), "xyr": torch.tensor(np.array(xyr), dtype=torch.float32)}
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A detector trained for a few hundred steps on synthetic patches (a few seconds)."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    detector = BallDetector(ModelConfig())
+    task = DetectionTask()
+    images, labels = _training_patches(512, rng)
+    opt = torch.optim.Adam(detector.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(0)
+    detector.train()
+    for _ in range(150):
+        idx = torch.randint(0, len(images), (32,), generator=generator)
+        batch = {k: v[idx] for k, v in labels.items()}
+        loss, _ = task.loss(detector(images[idx]), task.targets(images[idx], batch))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    torch.set_num_threads(threads)
+    return detector.eval()
+
+
+def _windows_around(windows: np.ndarray, ball) -> np.ndarray:
+    """Windows holding the ball's centre in their inner part at about the trained scale."""
+    cx, cy, r = ball
+    side = windows[:, 2]
+    x, y = (cx - windows[:, 0]) / side, (cy - windows[:, 1]) / side
+    share = 2 * r / side
+    return windows[(x > 0.2) & (x < 0.8) & (y > 0.2) & (y < 0.8) & (share > 0.3) & (share < 0.75)]
+
+
+def test_both_generators_put_a_window_around_the_ball_and_count_candidates():
+    rgb = make_frame()
+    classical = ClassicalProposals(max_candidates=24)
+    windows = classical(rgb)
+    assert 0 < len(windows) <= 24 and windows.shape[1] == 3
+    assert len(_windows_around(windows, BALL)) >= 1
+    blobs = classical.blobs(rgb)
+    assert math.hypot(blobs[0, 0] - BALL[0], blobs[0, 1] - BALL[1]) < BALL[2]  # the ball is the strongest blob
+    sliding = SlidingProposals([0.1, 0.2], 0.5)
+    grid = sliding(rgb)
+    assert len(_windows_around(grid, BALL)) >= 1
+    # 24 px windows at a 12 px step, 48 at 24; the last row / column aligned to the frame edge.
+    assert len(grid) == 26 * 19 + 13 * 9
+    assert grid[:, 0].max() + grid[grid[:, 0].argmax(), 2] == 320
+    assert ((grid[:, 0] >= 0) & (grid[:, 1] >= 0) & (grid[:, 0] + grid[:, 2] <= 320)
+            & (grid[:, 1] + grid[:, 2] <= 240)).all()
+    assert make_generator(DetectConfig(proposals="sliding")).name == "sliding"
+    assert make_generator(DetectConfig()).name == "classical"
+
+
+def test_windows_are_placed_and_cut_as_the_patches_stage_does():
+    rgb = make_frame()
+    # Inside the frame: centred. At the border: moved inside, the centre kept off the window's edge.
+    assert ball_window(100, 100, 40, 320, 240) == (80, 80)
+    assert ball_window(3, 120, 40, 320, 240) == (0, 100)  # moved inside: the ball sits at 3 / 40 of it
+    assert ball_window(1, 120, 40, 320, 240) == (pytest.approx(1 - 0.05 * 40), 100)  # not past 0.05 of the side
+    windows = np.array([[10.5, 20.25, 40.0], [-5.0, 200.0, 64.0], [100.0, 100.0, 16.0]])
+    patches = crop_windows(rgb, windows, 32)
+    for p, (x, y, s) in zip(patches, windows):
+        assert np.array_equal(p, _crop(rgb, x, y, s, 32))
+
+
+def test_detections_map_window_coordinates_back_to_the_frame():
+    """A real (untrained) detector: every candidate's circle is window + xyr x side."""
+    torch.manual_seed(3)
+    scorer = TorchScorer(BallDetector(ModelConfig()))
+    rgb = make_frame()
+    windows = np.array([[10.0, 20.0, 40.0], [150.0, 90.0, 80.0], [300.0, 200.0, 30.0]])
+    found = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, batch_size=2))
+    prob, xyr = scorer(crop_windows(rgb, windows, 32))
+    order = np.argsort(-prob, kind="stable")
+    assert np.allclose(found["score"], prob[order])
+    expect = windows[order, :2] + xyr[order, :2] * windows[order, 2:]
+    assert np.allclose(np.stack([found["cx"], found["cy"]], 1), expect, atol=1e-4)
+    assert np.allclose(found["r"], xyr[order, 2] * windows[order, 2], atol=1e-4)
+    assert np.allclose(found["window_size"], windows[order, 2])
+
+
+@pytest.mark.parametrize("generator", ["classical", "sliding"])
+def test_detect_finds_the_ball(trained, generator):
+    config = DetectConfig(proposals=generator, sliding_scales=[0.1, 0.2], score_threshold=0.3)
+    frames = [({"frame_id": "f0", "source": "s", "camera": "upper"}, make_frame(1)),
+              ({"frame_id": "f1", "source": "s", "camera": "upper"}, make_frame(2, ball=None))]
+    result = detect_frames(trained, frames, config)
+    assert list(result.frames["frame_id"]) == ["f0", "f1"]
+    assert (result.frames["candidates"] > 0).all() and result.generator == generator
+    det = result.detections
+    assert list(det.columns) == schema.DETECTIONS.names
+    best = det[det["frame_id"] == "f0"].iloc[0]
+    assert best["score"] > 0.5
+    iou = circle_iou([[best["cx"], best["cy"], best["r"]]], [BALL])[0, 0]
+    assert math.hypot(best["cx"] - BALL[0], best["cy"] - BALL[1]) < 0.5 * BALL[2] and iou > 0.5, best
+    # NMS left one confident detection per ball (a window seeing a sliver of the ball may add a weak
+    # one beside it), and the frame without a ball has at most weak ones.
+    near = det[(det["frame_id"] == "f0") & (np.hypot(det["cx"] - BALL[0], det["cy"] - BALL[1]) < 2 * BALL[2])]
+    assert (near["score"] >= 0.5).sum() == 1
+    assert (det.loc[det["frame_id"] == "f1", "score"] < best["score"]).all()
+    m = frame_ap(det, _labels([("f0", *BALL)]), result.frames["frame_id"])
+    assert m["ap50"] > 0.5 and m["frames"] == 2 and m["balls"] == 1
+
+
+def test_circle_nms_keeps_the_best_of_overlapping_circles():
+    circles = np.array([[10, 10, 5], [11, 10, 5], [40, 40, 5], [10, 10, 5.2], [60, 60, 10], [65, 60, 3]], float)
+    scores = np.array([0.5, 0.9, 0.3, 0.9, 0.8, 0.85])
+    # 3 and 0 overlap the stronger 1; 4 holds the centre of the stronger 5 (IoU only 0.09): dropped too.
+    assert list(circle_nms(circles, scores, 0.3)) == [1, 5, 2]
+    far = np.array([[10, 10, 5], [20, 10, 5]], float)  # IoU 0, centres outside each other
+    assert list(circle_nms(far, np.array([0.2, 0.4]), 0.3)) == [1, 0]
+    assert len(circle_nms(np.zeros((0, 3)), np.zeros(0), 0.3)) == 0
+
+
+def _labels(rows) -> pd.DataFrame:
+    """LABELS rows from (frame_id, cx, cy, r); r NaN -> a box (cx, cy) = centre, side 2 * 10."""
+    out = []
+    for fid, cx, cy, r in rows:
+        half = 10 if math.isnan(r) else r
+        out.append({"frame_id": fid, "cls": "ball", "x1": cx - half, "y1": cy - half, "x2": cx + half,
+                    "y2": cy + half, "cx": cx if not math.isnan(r) else math.nan,
+                    "cy": cy if not math.isnan(r) else math.nan, "r": r, "score": 1.0, "backend": "labels",
+                    "backend_version": "1", "origin": "refined"})
+    out.append({"frame_id": rows[0][0], "cls": "robot", "x1": 0, "y1": 0, "x2": 50, "y2": 90, "cx": math.nan,
+                "cy": math.nan, "r": math.nan, "score": 1.0, "backend": "labels", "backend_version": "1",
+                "origin": "refined"})
+    return pd.DataFrame(out, columns=schema.LABELS.names)
+
+
+def _dets(rows) -> pd.DataFrame:
+    return pd.DataFrame([{"frame_id": f, "cx": cx, "cy": cy, "r": r, "score": s} for f, cx, cy, r, s in rows])
+
+
+def test_frame_ap_equals_hand_computed_values():
+    labels = _labels([("a", 100, 100, 10), ("b", 50, 50, math.nan)])  # b: a 20 px box -> circle r = 10
+    dets = _dets([("a", 100, 100, 10 / 0.9, 0.9),  # same centre, IoU (10 / 11.1)^2 = 0.81
+                  ("a", 300, 300, 10, 0.8),  # false positive
+                  ("c", 20, 20, 5, 0.95)])  # false positive in a frame without a ball
+    m = frame_ap(dets, labels, ["a", "b", "c"])
+    # Ranked: FP (0.95), TP (0.9), FP (0.8) with 2 balls: precision 0, 1/2, 1/3 at recall 0, 1/2, 1/2;
+    # interpolated 1/2 up to recall 0.5: 51 of the 101 recall points -> AP = 51 * 0.5 / 101.
+    ap = 51 * 0.5 / 101
+    assert m["ap50"] == pytest.approx(ap)
+    assert [m[f"ap{t}"] for t in (70, 75, 80, 85, 90, 95)] == pytest.approx([ap, ap, ap, 0, 0, 0])
+    assert m["map_70_95"] == pytest.approx(ap / 2)
+    assert (m["frames"], m["balls"], m["detections"]) == (3, 2, 3)
+    # Frame b's ball, from its box, matched exactly; only frames a and b evaluated.
+    m = frame_ap(_dets([("b", 50, 50, 10, 0.6), ("a", 100, 100, 10, 0.7)]), labels, ["a", "b"])
+    assert m["ap50"] == pytest.approx(1.0) and m["map_70_95"] == pytest.approx(1.0)
+    # Frame a only: its one detection matches; the ball of b is not counted.
+    assert frame_ap(dets, labels, ["a"])["ap50"] == pytest.approx(1.0)
+    # Default frames: every frame with a detection or a ball.
+    assert frame_ap(dets, labels)["frames"] == 3
+    assert math.isnan(frame_ap(dets, labels, ["c"])["ap50"])  # no ball: AP undefined
+
+
+def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained, tmp_path):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"upper_{i:06d}.png"), cv2.cvtColor(make_frame(i + 5), cv2.COLOR_RGB2BGR))
+    frames = list(iter_frames([folder]))
+    assert len(frames) == 3 and frames[0][1].shape == (240, 320, 3)
+    ids = [m["frame_id"] for m, _ in frames]
+    labels = _labels([(i, *BALL) for i in ids])
+    store.write_table(tmp_path / "labels.parquet", labels, schema.LABELS)
+    extractor, heads = split_state(trained)
+    save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,
+                    config=trained.config)
+    out = tmp_path / "out"
+    result = run_detect(tmp_path / "model.pt", [folder], out, DetectConfig(), draw_overlays=True, video=True,
+                        labels=tmp_path / "labels.parquet", metrics_path=tmp_path / "metrics.json", progress=False)
+    det = store.read_table(out / "detections.parquet", schema.DETECTIONS)
+    assert len(det) == len(result.detections) and set(det["frame_id"]) <= set(ids)
+    assert sorted(p.stem for p in (out / "overlays").glob("*.png")) == sorted(ids)
+    assert (out / "video").glob("*.mp4") and all(p.stat().st_size > 0 for p in (out / "video").glob("*.mp4"))
+    per_frame = pd.read_csv(out / "frames.csv")
+    assert list(per_frame["frame_id"]) == ids and (per_frame["candidates"] > 0).all()
+    assert result.metrics["ap50"] > 0.5 and result.metrics["balls"] == 3
+    assert "full-frame ball AP@0.5" in result.summary().splitlines()[0]  # the headline comes first
+    import json
+
+    assert json.loads((tmp_path / "metrics.json").read_text())["full_frame"]["balls"] == 3
+    # The same frames from a frames store, selected by frame id, give the same detections.
+    from pipeline.extract import ExtractConfig, extract
+
+    extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
+    again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(),
+                       frame_ids=ids[:2], progress=False)
+    assert list(again.frames["frame_id"]) == ids[:2]
+    a = result.detections[result.detections["frame_id"].isin(ids[:2])].reset_index(drop=True)
+    pd.testing.assert_frame_equal(a, again.detections.reset_index(drop=True))
+
+
+def test_split_frame_ids(tmp_path):
+    path = tmp_path / "manifest.csv"
+    pd.DataFrame({"patch_id": ["p0", "p1", "p2"], "frame_id": ["f0", "f0", "f1"], "group": "g",
+                  "condition": "c", "label": [1, 0, 0], "split": ["test", "test", "val"]}).to_csv(path, index=False)
+    assert split_frame_ids(path, "test") == {"f0"}
+    with pytest.raises(InputError, match=r"manifest\.csv: no frames in split 'train'"):
+        split_frame_ids(path, "train")
+
+
+def test_bad_input_names_the_file(tmp_path):
+    with pytest.raises(InputError, match=r"missing\.pt: no such model file"):
+        load_scorer(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"junk")
+    with pytest.raises(InputError, match=r"junk\.pt: not a checkpoint"):
+        load_scorer(junk)
+    bad_onnx = tmp_path / "bad.onnx"
+    bad_onnx.write_bytes(b"junk")
+    with pytest.raises(InputError, match=r"bad\.onnx: not a loadable ONNX model"):
+        load_scorer(bad_onnx)
+    torch.manual_seed(0)
+    d = BallDetector(ModelConfig())
+    extractor, heads = split_state(d)
+    save_checkpoint(tmp_path / "m.pt", kind="detector", extractor_state=extractor, heads_state=heads, config=d.config)
+    with pytest.raises(InputError, match=r"nowhere: no such file or folder"):
+        run_detect(tmp_path / "m.pt", [tmp_path / "nowhere"], tmp_path / "out", DetectConfig(), progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_detect_config_validates_through_params():
+    assert build(DetectConfig, {"proposals": "sliding", "sliding_scales": [0.1, 1]}, "detect").proposals == "sliding"
+    from pipeline.errors import ParamsError
+
+    with pytest.raises(ParamsError, match=r"detect\.proposals: must be one of") as e:
+        build(DetectConfig, {"proposals": "yolo", "nms_iou": 0, "batch_size": 0}, "detect")
+    assert "detect.nms_iou" in str(e.value) and "detect.batch_size" in str(e.value)
