@@ -19,12 +19,13 @@ def commands() -> list[str]:
 
 
 def test_every_command_has_help():
-    assert {"simulate", "extract"} <= set(commands())
+    assert {"simulate", "extract", "prelabel", "patches", "export-labels", "import-labels", "split", "pretrain",
+            "maml", "adapt", "finetune", "evaluate", "report", "detect", "export"} <= set(commands())
     for command in commands():
         done = subprocess.run([sys.executable, "-m", "pipeline", command, "--help"], cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
-        assert "usage: python -m pipeline" in done.stdout and "--out" in done.stdout
+        assert f"usage: python -m pipeline {command}" in done.stdout and "options:" in done.stdout
 
 
 def test_console_script_is_declared():
