@@ -92,7 +92,7 @@ maml:                    # meta-learning over deployment conditions -> models/pr
   conditions: auto       # auto: the condition metadata, else k-means on frame colour statistics; metadata / kmeans
   n_conditions: 4        # k of the k-means fallback
   holdout: [dusk]        # left out of meta-training: `adapt --condition dusk` shows adaptation to a new condition
-  meta_iterations: 50
+  meta_iterations: 40     # the demo: ~20 s, no more than one pretext task
   meta_batch: 3
   support: 16
   query: 32
@@ -118,7 +118,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   seeds: [0, 1, 2]
   label_fractions: [0.1, 1.0]    # nested subsets of the train split (label efficiency)
   reg_weight: 1.0        # (x, y, r) L1 against the BCE
-  train: {}              # overrides of the train section for fine-tuning, e.g. {epochs: 15}
+  train: {epochs: 8}     # overrides of the train section for fine-tuning (the demo fits its ~10 min budget)
 
 detect:                  # full-frame detection with the patch model
   proposals: classical   # classical (blob + circle evidence on the field) or sliding (dense, slow baseline)
