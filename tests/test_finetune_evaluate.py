@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import synthetic_splits
+from synthetic import synthetic_splits
 
 from pipeline import imaging
 from pipeline.errors import InputError

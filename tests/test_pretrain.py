@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import synthetic_splits
+from synthetic import synthetic_splits
 
 from pipeline.errors import InputError, ParamsError
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector

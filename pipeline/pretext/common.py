@@ -13,8 +13,11 @@ GRAY_WEIGHTS = (0.299, 0.587, 0.114)
 
 def grayscale(images: torch.Tensor) -> torch.Tensor:
     """Raw RGB [N, 3, S, S] -> luma [N, 1, S, S], same value range (unrounded, unlike OpenCV's uint8)."""
-    w = torch.tensor(GRAY_WEIGHTS, device=images.device).view(1, 3, 1, 1)
-    return (images.float() * w).sum(1, keepdim=True)
+    # Elementwise, in a fixed order: a sum over the channel axis is a reduction whose rounding
+    # follows the memory layout and alignment, and the targets would differ from run to run.
+    x = images.float()
+    r, g, b = GRAY_WEIGHTS
+    return (x[:, 0:1] * r + x[:, 1:2] * g) + x[:, 2:3] * b
 
 
 class Decoder(nn.Module):

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -28,16 +27,19 @@ EDGE_FLOOR = 0.5  # the magnitude of a step of 1/8 of the range: weaker patches 
 def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
     """Normalised Sobel magnitude of a stack of grayscale patches [N, H, W] in 0..1 -> float32 0..1.
 
-    One cv2.Sobel call per direction for the whole stack: each patch is padded by one pixel
-    (reflect-101, as cv2 does at a border) and the padded patches stacked into one tall image,
-    so no kernel sees a neighbour patch and the result equals per-patch cv2.Sobel.
+    The 3x3 Sobel of ``cv2.Sobel`` (ksize 3, reflect-101 border), written as array arithmetic
+    on the padded stack: cv2 itself picks SIMD paths by buffer alignment, so the same patches
+    came out different in the last bit from call to call and training was not reproducible.
+    Agrees with per-patch ``cv2.Sobel`` to float precision (tested).
     """
-    n, h, w = gray.shape
-    tall = np.pad(gray.astype(np.float32), ((0, 0), (1, 1), (1, 1)), mode="reflect").reshape(n * (h + 2), w + 2)
-    gx = cv2.Sobel(tall, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(tall, cv2.CV_32F, 0, 1, ksize=3)
-    magnitude = cv2.magnitude(gx, gy).reshape(n, h + 2, w + 2)[:, 1:-1, 1:-1]
-    return np.ascontiguousarray(magnitude) / np.float32(SOBEL_MAX)
+    p = np.pad(gray.astype(np.float32), ((0, 0), (1, 1), (1, 1)), mode="reflect")
+    left, right = p[:, :, :-2], p[:, :, 2:]
+    dx = right - left  # [N, H + 2, W]
+    gx = dx[:, :-2] + 2 * dx[:, 1:-1] + dx[:, 2:]
+    top, bottom = p[:, :-2, :], p[:, 2:, :]
+    dy = bottom - top  # [N, H, W + 2]
+    gy = dy[:, :, :-2] + 2 * dy[:, :, 1:-1] + dy[:, :, 2:]
+    return np.sqrt(gx * gx + gy * gy) / np.float32(SOBEL_MAX)
 
 
 def edge_targets(images: torch.Tensor) -> torch.Tensor:

@@ -59,3 +59,10 @@ def test_grayscale_of_known_colours_matches_opencv():
     torch.testing.assert_close(gray[:, 0, 0, 0], torch.tensor([76.245, 149.685, 29.07, 124.2]))
     opencv = cv2.cvtColor(colours[None], cv2.COLOR_RGB2GRAY)[0]
     np.testing.assert_allclose(gray[:, 0, 0, 0].numpy(), opencv, atol=0.5)
+
+
+def test_edge_targets_are_reproducible():
+    # OpenCV's multi-threaded filter rounds differently from call to call on large stacks.
+    images = torch.rand(256, 3, 32, 32, generator=torch.Generator().manual_seed(0)) * 255
+    first = edge_targets(images)
+    assert all(torch.equal(first, edge_targets(images)) for _ in range(10))

@@ -1,4 +1,4 @@
-"""Fixtures shared by the stage tests: a split stage's folder made from synthetic patches."""
+"""Test data shared by the stage tests: a split stage's folder made from synthetic patches."""
 
 from __future__ import annotations
 
