@@ -36,13 +36,6 @@ from pipeline.proposals import ClassicalProposals, SlidingProposals, ball_window
 BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 def _draw_ball(img: np.ndarray, cx: float, cy: float, r: float) -> None:
     h, w = img.shape[:2]

@@ -21,13 +21,6 @@ ort = pytest.importorskip("onnxruntime")
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "spl-roboeireann"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 def _checkpoint(path: Path, seed: int = 0, config: ModelConfig | None = None) -> Path:
     torch.manual_seed(seed)

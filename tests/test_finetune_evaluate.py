@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from synthetic import synthetic_splits
 
 from pipeline import imaging
@@ -22,13 +21,6 @@ from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=3)
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_label_subsets_are_nested_stratified_and_seeded():

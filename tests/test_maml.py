@@ -36,13 +36,6 @@ from pipeline.training import PatchData, seed_everything
 TINY = {"channels": [4, 4, 4], "backbone_layers": 1, "classifier_hidden": [8], "regressor_hidden": [8]}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 # --------------------------------------------------------------------------------------------
 # A family of tasks with a known answer: uniform-colour patches, "ball" iff the colour lies on

@@ -19,13 +19,6 @@ from pipeline.training import TrainConfig
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 @pytest.fixture(scope="module")
 def splits(tmp_path_factory):

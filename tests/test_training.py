@@ -18,13 +18,6 @@ from pipeline.training import PatchData, TrainConfig, evaluate, fit, lr_factor, 
 SMALL = ModelConfig(channels=(4, 8, 8), backbone_layers=3, classifier_hidden=(16,), regressor_hidden=(16,))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 def tiny_data(n: int = 32, seed: int = 0) -> PatchData:
     """Smooth random tinted patches; odd ones carry a bright disc (a "ball") with its x, y, r."""

@@ -1,3 +1,5 @@
+"""Shared by every test: torch on one thread."""
+
 import pytest
 import torch
 
