@@ -92,7 +92,7 @@ maml:                    # meta-learning over deployment conditions -> models/pr
   conditions: auto       # auto: the condition metadata, else k-means on frame colour statistics; metadata / kmeans
   n_conditions: 4        # k of the k-means fallback
   holdout: [dusk]        # left out of meta-training: `adapt --condition dusk` shows adaptation to a new condition
-  meta_iterations: 40     # the demo: ~20 s, no more than one pretext task
+  meta_iterations: 40
   meta_batch: 3
   support: 16
   query: 32
@@ -111,7 +111,7 @@ maml:                    # meta-learning over deployment conditions -> models/pr
   checkpoint_every: 10
   seed: 0
   device: auto
-  threads: 1
+  threads: 0             # 0 = torch's default (both cores: 40 iterations in ~20 s)
 
 finetune:                # one finetune@<init>-<seed> stage per pair
   inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt

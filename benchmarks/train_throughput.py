@@ -18,7 +18,7 @@ The MAML section (part of the default run; ``--maml`` runs it alone) times meta-
 support 16 + query 32, the full detector), second- and first-order, ``--maml-steps`` inner
 steps. Each configuration runs in a fresh subprocess, which reports meta-iterations/s (median
 over the iterations after the first) and peak memory: on CUDA ``torch.cuda.max_memory_allocated``
-(tensors only); on the CPU the growth of the process's peak resident set (``ru_maxrss``) from
+(tensors only); on the CPU the growth of the process's resident set (sampled) from
 just before the first meta-iteration to the end - coarse (allocator caching and page
 granularity included) but honest: tracemalloc cannot see torch's C++ allocations.
 """
@@ -228,10 +228,42 @@ def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: i
 # MAML: meta-iterations/s and memory, second- vs first-order
 
 
+class RssSampler:
+    """Peak growth of the resident set while the block runs, sampled every 2 ms from
+    /proc/self/statm: ru_maxrss only rises past the process's earlier peak, so memory that the
+    meta-graph reuses from before would read as +0."""
+
+    def __enter__(self):
+        import threading
+
+        self.page = os.sysconf("SC_PAGE_SIZE")
+        self.before = self.peak = self._rss()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        return self
+
+    def _rss(self) -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * self.page
+
+    def _run(self) -> None:
+        while not self.stop.wait(0.002):
+            self.peak = max(self.peak, self._rss())
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.peak = max(self.peak, self._rss())
+
+    @property
+    def growth_mb(self) -> float:
+        return (self.peak - self.before) / 2**20
+
+
 def maml_child(order: str, device: str, steps: int, iterations: int, threads: int) -> dict:
     """One configuration, run in a fresh process (so its memory peak is its own)."""
     import json
-    import resource
 
     from pipeline.maml import MamlParams, meta_train
     from pipeline.models import BallDetector
@@ -250,16 +282,17 @@ def maml_child(order: str, device: str, steps: int, iterations: int, threads: in
     task = DetectionTask()
     task.loss(model(images), task.targets(images, labels))[0].backward()
     model.zero_grad(set_to_none=True)
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    sampler = RssSampler()
     if dev.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
-    result = meta_train(model, tasks, {}, params)
+    with sampler:
+        result = meta_train(model, tasks, {}, params)
     seconds = [row["seconds"] for row in result.history[1:]]
     out = {"order": order, "device": device, "steps": steps, "threads": torch.get_num_threads(),
            "it_per_s": 1 / statistics.median(seconds),
-           "rss_growth_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024}
+           "rss_growth_mb": sampler.growth_mb}
     if dev.type == "cuda":
         out["cuda_peak_mb"] = (torch.cuda.max_memory_allocated() - base) / 2**20
     print(json.dumps(out))
