@@ -42,3 +42,24 @@ def synthetic_splits(out: Path, n: int = 64, size: int = 32, seed: int = 0) -> P
     df.assign(group=df["source"])[["patch_id", "frame_id", "group", "condition", "label", "split"]].to_csv(
         out / "manifest.csv", index=False)
     return out
+
+
+def train_steps(task, images, labels, steps: int = 20, lr: float = 1e-3) -> tuple[list[float], dict]:
+    """AdamW steps of ``task``'s model (on a fresh extractor, seed 0) on one fixed batch: the
+    losses and the last metrics, for "a few steps reduce the loss" tests."""
+    import torch
+
+    from pipeline.models import FeatureExtractor
+
+    torch.manual_seed(0)
+    model = task.build(FeatureExtractor())
+    targets = task.targets(images, labels)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss, metrics = task.loss(model(images), targets)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(metrics["loss"])
+    return losses, metrics

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from synthetic import train_steps
 
 from pipeline.models import DetectionTask, FeatureExtractor
 
@@ -18,19 +19,8 @@ def _batch(n: int = 16):
 
 
 def test_a_few_steps_reduce_the_loss():
-    torch.manual_seed(0)
     task = DetectionTask()
-    model = task.build(FeatureExtractor())
-    images, labels = _batch()
-    targets = task.targets(images, labels)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(20):
-        loss, metrics = task.loss(model(images), targets)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(metrics["loss"])
+    losses, metrics = train_steps(task, *_batch())
     assert losses[-1] < 0.7 * losses[0]
     assert set(metrics) == {"loss", "bce", "l1", "accuracy"}
 

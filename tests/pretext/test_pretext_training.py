@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from synthetic import train_steps
 
 from pipeline.models import FeatureExtractor
 from pipeline.pretext import TASKS
@@ -23,19 +24,8 @@ def _batch():
 
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_a_few_steps_reduce_the_loss(name):
-    torch.manual_seed(0)
     task = TASKS[name]()
-    model = task.build(FeatureExtractor())
-    images, labels = _batch()
-    targets = task.targets(images, labels)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(20):
-        loss, metrics = task.loss(model(images), targets)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(metrics["loss"])
+    losses, metrics = train_steps(task, *_batch())
     assert losses[-1] < 0.8 * losses[0], losses
 
 
