@@ -11,6 +11,7 @@ initialisation is chosen on the validation loss, never on test.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -224,8 +225,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
         imported = import_labels(tmp / "frames", pd.DataFrame(columns=schema.LABELS.names), Path(labels), refine_config)
         store.write_table(tmp / "labels.parquet", imported.labels, schema.LABELS)
         origins = dict.fromkeys(imported.frames["frame_id"], "refined")
-        config = patches_config if patches_config.size == ckpt.config.patch_size else \
-            type(patches_config)(**{**patches_config.__dict__, "size": ckpt.config.patch_size})
+        config = dataclasses.replace(patches_config, size=ckpt.config.patch_size)
         cut_patches(tmp / "frames", tmp / "labels.parquet", tmp / "patches", config, progress=False,
                     frame_origins=origins)
         table = read_patches(tmp / "patches")
