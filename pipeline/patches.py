@@ -106,6 +106,17 @@ def _window_inside(cx: float, cy: float, side: float, width: int, height: int) -
     return x0, y0
 
 
+def ball_window(cx: float, cy: float, side: float, width: int, height: int,
+                offset: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float]:
+    """Top-left of a positive's window of ``side``: centred at the ball plus ``offset``, moved
+    inside the frame where it fits, but never so far that the ball's centre leaves the window's
+    inner margin. A ball cut by the border may have its centre outside the frame: the window
+    then reaches past the border (edge pixels replicated) so the centre stays inside the patch."""
+    x0, y0 = _window_inside(cx + offset[0], cy + offset[1], side, width, height)
+    margin = CENTRE_MARGIN * side
+    return min(max(x0, cx + margin - side), cx - margin), min(max(y0, cy + margin - side), cy - margin)
+
+
 def _overlap(x0: float, y0: float, side: float, boxes: list[tuple[float, float, float, float, float]]) -> float:
     """Largest share of a ball box (x1, y1, x2, y2, area) covered by the window. Plain floats:
     a frame holds a handful of balls, and numpy's per-call cost would dominate."""
@@ -209,12 +220,7 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
         share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
         side = 2 * r / share
         dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
-        x0, y0 = _window_inside(cx + dx, cy + dy, side, width, height)
-        # A ball cut by the border may have its centre outside the frame: the window then
-        # reaches past the border (edge pixels replicated) so the centre stays inside the patch.
-        margin = CENTRE_MARGIN * side
-        x0 = min(max(x0, cx + margin - side), cx - margin)
-        y0 = min(max(y0, cy + margin - side), cy - margin)
+        x0, y0 = ball_window(cx, cy, side, width, height, (dx, dy))
         radii.append(r)
         rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i}", "label": 1, "kind": "positive",
                      "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from pipeline.labelers.classical import ClassicalConfig, _chroma, _fit_field
-from pipeline.patches import CENTRE_MARGIN, _window_inside, hard_candidates
+from pipeline.patches import ball_window, hard_candidates
 
 GENERATORS = ("classical", "sliding")
 MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
@@ -70,15 +70,6 @@ class DetectConfig:
         if self.every_nth < 1:
             problems.append(f"every_nth: must be >= 1, got {self.every_nth}")
         return problems
-
-
-def ball_window(cx: float, cy: float, side: float, width: int, height: int) -> tuple[float, float]:
-    """Top-left of the window of ``side`` around a ball at (cx, cy), placed as the patches stage
-    places a positive: inside the frame where it fits, but never so far that the centre leaves
-    the window's inner margin (a ball at the border gets a window reaching past it)."""
-    x0, y0 = _window_inside(cx, cy, side, width, height)
-    margin = CENTRE_MARGIN * side
-    return min(max(x0, cx + margin - side), cx - margin), min(max(y0, cy + margin - side), cy - margin)
 
 
 def blob_windows(blobs: np.ndarray, width: int, height: int, scales, ball_share: float,
