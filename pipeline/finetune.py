@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import InputError, ParamsError
+from pipeline.errors import InputError
 from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
@@ -63,11 +63,7 @@ def load_config(params_path: str | Path) -> tuple[FinetuneConfig, TrainConfig, M
     finetune = build(FinetuneConfig, load_section(params_path, "finetune"), "finetune")
     train = build(TrainConfig, {**load_section(params_path, "train"), **finetune.train}, "train")
     pretext = build(PretextParams, load_section(params_path, "pretext"), "pretext")
-    try:
-        model = ModelConfig(**pretext.model)
-    except (TypeError, ValueError) as e:
-        raise ParamsError(f"pretext.model: {e}") from None
-    return finetune, train, model
+    return finetune, train, pretext.model_config()
 
 
 def nested_subsets(labels: np.ndarray, fractions: list[float], seed: int) -> dict[float, np.ndarray]:

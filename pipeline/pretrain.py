@@ -50,6 +50,13 @@ class PretextParams:
         problems += [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
         return problems
 
+    def model_config(self) -> ModelConfig:
+        """The detector's config from ``model`` (pretext tasks and fine-tuning share it)."""
+        try:
+            return ModelConfig(**self.model)
+        except (TypeError, ValueError) as e:
+            raise ParamsError(f"pretext.model: {e}") from None
+
 
 @dataclass
 class PretrainConfig:
@@ -92,11 +99,7 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
     values = {**load_section(params_path, "train"), **overrides,
               **{k: v for k, v in (train_overrides or {}).items() if v is not None}}
     train = build(TrainConfig, values, "train")
-    try:
-        model = ModelConfig(**pretext.model)
-    except (TypeError, ValueError) as e:
-        raise ParamsError(f"pretext.model: {e}") from None
-    config = PretrainConfig(task=task, task_params=task_section, train=train, model=model)
+    config = PretrainConfig(task=task, task_params=task_section, train=train, model=pretext.model_config())
     problems = config.validate()
     if problems:
         raise ParamsError("invalid settings:\n  " + "\n  ".join(f"pretext.{p}" for p in problems))
