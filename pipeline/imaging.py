@@ -83,6 +83,7 @@ def decode_bhuman_jpeg(data: bytes, pairs: int, rows: int) -> np.ndarray:
                 raise FrameError(f"B-Human JPEGImage must be a 4-channel JPEG, got mode {im.mode}")
             if im.size != (pairs, rows):
                 raise FrameError(f"JPEG is {im.size[0]}x{im.size[1]}, header says {pairs}x{rows}")
+            check_decoded_size(pairs, rows, 4, len(data))
             packed = 255 - np.asarray(im)
     except FrameError:
         raise
@@ -112,6 +113,8 @@ def decode_raw(data: bytes, encoding: str, width: int, height: int, step: int = 
         raise FrameError(f"impossible image size {width}x{height}")
     row_bytes = width * bytes_per_px
     step = step or row_bytes
+    if height == 1:  # one row: the step (padding to a next row) is never used, however big it says it is
+        step = row_bytes
     if step < row_bytes or len(data) < step * (height - 1) + row_bytes:
         raise FrameError(
             f"{encoding} {width}x{height} with step {step} needs {step * height} bytes, got {len(data)}"
@@ -139,8 +142,38 @@ def decode_raw(data: bytes, encoding: str, width: int, height: int, step: int = 
     return np.repeat(px, 3, axis=2)  # mono8
 
 
+# A compressed image may claim at most this many decoded bytes (RGB) plus DECODED_PER_BYTE per
+# byte of the file: far more than any camera frame needs (deflate, the best of these codecs on a
+# flat image, packs 1032 bytes into one), far less than the gigabytes a damaged header can claim
+# in a few bytes, which OpenCV would allocate before finding the data missing.
+DECODED_BASE = 64 << 20
+DECODED_PER_BYTE = 1100
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG / PNG / WebP / BMP / TIFF header, without decoding; None where
+    Pillow does not recognise the header (OpenCV may still decode it)."""
+    try:
+        with Image.open(io.BytesIO(data)) as im:  # reads the header only
+            return im.size
+    except Image.DecompressionBombError as exc:
+        raise FrameError(f"image header claims an impossible size ({exc})") from exc
+    except Exception:  # noqa: BLE001 - UnidentifiedImageError, or any error of a header Pillow cannot parse
+        return None
+
+
+def check_decoded_size(width: int, height: int, channels: int, data_len: int) -> None:
+    """FrameError where ``data_len`` bytes claim a decoded image out of proportion to them."""
+    needed = width * height * channels
+    if width <= 0 or height <= 0 or needed > DECODED_BASE + DECODED_PER_BYTE * data_len:
+        raise FrameError(f"image header claims {width}x{height} pixels from {data_len} bytes of data: damaged")
+
+
 def decode_compressed(data: bytes) -> np.ndarray:
     """JPEG / PNG / WebP bytes -> RGB (OpenCV, EXIF orientation applied as annotation tools do)."""
+    size = image_size(data) if data else None
+    if size is not None:
+        check_decoded_size(size[0], size[1], 3, len(data))
     try:
         arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     except cv2.error as exc:

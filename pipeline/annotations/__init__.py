@@ -8,11 +8,10 @@ folder of ``.txt`` labels is YOLO, and a folder holding exactly one recognised f
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from pipeline.annotations import coco, cvat, labelstudio, yolo
-from pipeline.annotations.base import Box, ImageAnnotations, SkippedShapes, label_set
+from pipeline.annotations.base import Box, ImageAnnotations, SkippedShapes, label_set, load_json
 from pipeline.errors import InputError
 
 __all__ = ["FORMATS", "Box", "ImageAnnotations", "SkippedShapes", "detect", "read", "write"]
@@ -93,10 +92,7 @@ def _sniff(path: Path) -> str:
             raise InputError(path, f"XML root is <{root.tag}>, not CVAT's <annotations>")
         return "cvat"
     if head[:1] in (b"{", b"["):
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(path, f"not valid JSON ({exc})") from None
+        data = load_json(path)
         if isinstance(data, dict) and isinstance(data.get("images"), list):
             return "coco"
         if isinstance(data, list) and data and all(isinstance(t, dict) and "data" in t for t in data):

@@ -43,6 +43,8 @@ def parse(path: Path) -> ET.Element:
         line, column = exc.position
         problem = str(exc).split(": line")[0]  # expat's message without the position, given here
         raise InputError(path, f"not well-formed XML at line {line}, column {column + 1}: {problem}") from None
+    except (LookupError, ValueError) as exc:  # an encoding Python lacks, or one expat cannot stream (UTF-32)
+        raise InputError(path, f"XML in an encoding that cannot be read ({exc})") from None
 
 
 def read_file(path: Path) -> list[ImageAnnotations]:
@@ -128,7 +130,9 @@ def _shape(path: Path, shape: ET.Element, where: str, x1: float, y1: float, x2: 
             try:
                 score = float(text)
             except ValueError:
-                raise InputError(path, f"{where}: score attribute {text!r} is not a number") from None
+                score = math.nan
+            if not math.isfinite(score):
+                raise InputError(path, f"{where}: score attribute {text!r} is not a number")
         elif name != "score":
             attributes[name] = text
     return Box(label, x1, y1, x2, y2, score, attributes)

@@ -29,6 +29,8 @@ from xml.sax.saxutils import quoteattr
 from pipeline.annotations.base import (
     Box,
     ImageAnnotations,
+    load_json,
+    number,
     pair_circles,
     pixel_boxes,
     report_skipped,
@@ -45,10 +47,7 @@ SHAPES = ("rectangle", "ellipse", "polygon", "keypoint", "brush", "polyline", "b
 
 def load(path: Path) -> list:
     """The task list; malformed JSON names its line and column."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from None
+    data = load_json(path)
     if not isinstance(data, list):
         raise InputError(path, "not a Label Studio export: expected a list of tasks")
     return data
@@ -104,7 +103,8 @@ def _latest(path: Path, task: dict, key: str, where: str) -> tuple[str, list] | 
 
 
 def _number(value) -> float:
-    return float(value) if isinstance(value, (int, float)) else -math.inf
+    found = number(value)
+    return -math.inf if found is None else found
 
 
 def _image(path: Path, name: str, result: list, where: str) -> tuple[ImageAnnotations, Counter]:
@@ -116,13 +116,15 @@ def _image(path: Path, name: str, result: list, where: str) -> tuple[ImageAnnota
         if not isinstance(region, dict) or not isinstance(region.get("value"), dict):
             raise InputError(path, f"{at}: a result needs a 'value' object")
         kind, rotation = str(region.get("type", "")), region["value"].get("rotation") or 0
-        if kind in ("rectanglelabels", "ellipselabels") and not isinstance(rotation, (int, float)):
+        if kind in ("rectanglelabels", "ellipselabels") and number(rotation) is None:
             raise InputError(path, f"{at}: value.rotation must be a number of degrees, got {rotation!r}")
-        if kind in ("rectanglelabels", "ellipselabels") and rotation % 360:
+        if kind in ("rectanglelabels", "ellipselabels") and number(rotation) % 360:
             unsupported[f"rotated {kind}"] += 1
         elif kind in ("rectanglelabels", "ellipselabels"):
-            width = width or _size(path, region, "original_width", at)
-            height = height or _size(path, region, "original_height", at)
+            # Every region's size is checked, not only the first one's: the ellipse radius uses its own.
+            region_width = _size(path, region, "original_width", at)
+            region_height = _size(path, region, "original_height", at)
+            width, height = width or region_width, height or region_height
             regions.append((str(region.get("id", "")), _region(path, kind, region, at)))
         elif kind.removesuffix("labels") in SHAPES:
             unsupported[kind] += 1
@@ -140,21 +142,22 @@ def _size(path: Path, region: dict, key: str, where: str) -> int | None:
     value = region.get(key)
     if value is None:
         return None
-    if not isinstance(value, (int, float)) or value <= 0:
-        raise InputError(path, f"{where}: {key} must be a positive number, got {value!r}")
-    return int(value)
+    size = number(value)
+    if size is None or size < 1:
+        raise InputError(path, f"{where}: {key} must be a positive number of pixels, got {value!r}")
+    return int(size)
 
 
 def _region(path: Path, kind: str, region: dict, where: str) -> Box:
     """One rectangle / ellipse as fractions of the image side (clipped to it)."""
     value = region["value"]
     keys = ("x", "y", "width", "height") if kind == "rectanglelabels" else ("x", "y", "radiusX", "radiusY")
-    numbers = [value.get(key) for key in keys]
-    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers):
+    numbers = [number(value.get(key)) for key in keys]
+    if None in numbers:
         raise InputError(path, f"{where}: value needs numbers {', '.join(keys)}, got "
                                f"{ {k: value.get(k) for k in keys} }")
     labels = value.get(kind)
-    if not (isinstance(labels, list) and labels and isinstance(labels[0], str)):
+    if not (isinstance(labels, list) and labels and isinstance(labels[0], str) and labels[0]):
         raise InputError(path, f"{where}: value.{kind} must list the label, got {labels!r}")
     a, b, c, d = numbers
     if not (c > 0 and d > 0):
@@ -166,12 +169,17 @@ def _region(path: Path, kind: str, region: dict, where: str) -> Box:
                                "Label Studio values are percent of the image")
     x1, y1, x2, y2 = (min(max(v, 0.0), 100.0) / 100 for v in (x1, y1, x2, y2))
     score = region.get("score")
-    box = Box(labels[0], x1, y1, x2, y2, float(score) if isinstance(score, (int, float)) else None,
-              {"id": region.get("id")})
+    if isinstance(score, (int, float)) and not isinstance(score, bool):
+        score = number(score)
+        if score is None:
+            raise InputError(path, f"{where}: score must be a finite number, got {region.get('score')!r}")
+    else:
+        score = None
+    box = Box(labels[0], x1, y1, x2, y2, score, {"id": region.get("id")})
     if kind == "ellipselabels":
         # r as a fraction of the width: the mean of the radii in pixels needs the aspect ratio.
-        width, height = region.get("original_width"), region.get("original_height")
-        aspect = height / width if isinstance(width, (int, float)) and isinstance(height, (int, float)) else 1.0
+        width, height = number(region.get("original_width")), number(region.get("original_height"))
+        aspect = height / width if width and height and width > 0 and height > 0 else 1.0
         box.cx, box.cy, box.r = a / 100, b / 100, (c + d * aspect) / 200
     if not (box.x2 > box.x1 and box.y2 > box.y1):
         raise InputError(path, f"{where}: region lies outside the image")

@@ -6,11 +6,12 @@ image names, sizes or circles: the writer keeps the stems and the boxes (clipped
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import yaml
 
-from pipeline.annotations.base import Box, ImageAnnotations, label_set
+from pipeline.annotations.base import Box, ImageAnnotations, label_set, read_text
 from pipeline.errors import InputError
 from pipeline.store import atomic_dir, atomic_file
 
@@ -20,27 +21,43 @@ def class_names(folder: Path) -> dict[int, str] | None:
     candidates = sorted(folder.glob("*.yaml"), key=lambda p: (p.name != "data.yaml", p.name))
     for path in candidates:
         try:
-            data = yaml.safe_load(path.read_text())
+            data = yaml.safe_load(read_text(path))
         except yaml.YAMLError as exc:
             raise InputError(path, f"not valid YAML ({exc})") from None
+        except RecursionError:
+            raise InputError(path, "not valid YAML: nested too deeply to read") from None
         names = data.get("names") if isinstance(data, dict) else None
         if isinstance(names, list):
-            return {i: str(n) for i, n in enumerate(names)}
+            return {i: _name(path, i, n) for i, n in enumerate(names)}
         if isinstance(names, dict):
-            try:
-                return {int(k): str(v) for k, v in names.items()}
-            except ValueError:
-                raise InputError(path, f"names keys must be class ids, got {list(names)[:5]}") from None
+            ids = {}
+            for k, v in names.items():
+                if isinstance(k, bool) or not isinstance(k, (int, str)):
+                    raise InputError(path, f"names keys must be class ids, got {k!r}")
+                try:
+                    ids[int(k)] = _name(path, k, v)
+                except ValueError:
+                    raise InputError(path, f"names keys must be class ids, got {list(names)[:5]}") from None
+            return ids
     classes = folder / "classes.txt"
     if classes.is_file():
-        return {i: line.strip() for i, line in enumerate(classes.read_text().splitlines()) if line.strip()}
+        return {i: line.strip() for i, line in enumerate(read_text(classes).splitlines()) if line.strip()}
     return None
+
+
+def _name(path: Path, key, value) -> str:
+    """A class name from a dataset YAML: a scalar (a list or mapping there is a mistake, and
+    printing one built from YAML aliases could take gigabytes)."""
+    if isinstance(value, bool) or not isinstance(value, (str, int, float)) or not str(value).strip():
+        shown = repr(value) if isinstance(value, (str, int, float, type(None))) else type(value).__name__
+        raise InputError(path, f"names[{key!r}] must be a class name, got {shown}")
+    return str(value)
 
 
 def read_label_file(path: Path, names: dict[int, str]) -> list[Box]:
     """One YOLO txt file -> normalised boxes; a clear error naming the file and line."""
     boxes = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(read_text(path).splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
@@ -49,7 +66,9 @@ def read_label_file(path: Path, names: dict[int, str]) -> list[Box]:
             cls = int(parts[0])
             values = [float(v) for v in parts[1:]]
         except ValueError:
-            raise InputError(path, f"{where}: expected 'class cx cy w h', got {line.strip()!r}") from None
+            raise InputError(path, f"{where}: expected 'class cx cy w h', got {line.strip()[:200]!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise InputError(path, f"{where}: numbers must be finite, got {line.strip()[:200]!r}")
         if cls not in names:
             raise InputError(path, f"{where}: class id {cls} has no name (known: {sorted(names)})")
         score = None

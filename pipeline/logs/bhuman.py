@@ -45,6 +45,24 @@ CAMERAS = ("upper", "lower")  # CameraInfo::camera: 0 upper, 1 lower
 _PROCESS_THREADS = {ord("c"): "Cognition", ord("m"): "Motion", ord("d"): "Debug"}
 
 
+# Raw snappy inflates at most 64 bytes per 3-byte copy tag: a block announcing more than this
+# many times its compressed size is damaged.
+_SNAPPY_MAX_RATIO = 22
+
+
+def _snappy_length(buf, pos: int, end: int) -> int | None:
+    """The uncompressed length a raw snappy block starts with (a varint of at most 5 bytes)."""
+    value = 0
+    for k in range(5):
+        if pos + k >= end:
+            return None
+        byte = buf[pos + k]
+        value |= (byte & 0x7F) << (7 * k)
+        if not byte & 0x80:
+            return value
+    return None
+
+
 class _Truncated(Exception):
     """The buffer ended inside a structure."""
 
@@ -232,6 +250,15 @@ class BHumanReader:
                 if pos + 4 + n > len(mm):
                     report.truncated = True
                     report.problems.append(f"compressed block at byte {pos} is cut off ({n} bytes announced)")
+                    break
+                inflated = _snappy_length(mm, pos + 4, pos + 4 + n)
+                if inflated is None or inflated > _SNAPPY_MAX_RATIO * n:
+                    # Checked before inflating: the library allocates the announced size up front
+                    # (and aborts the process when that fails), whatever the block holds.
+                    announced = "an unreadable size" if inflated is None else f"{inflated} bytes"
+                    report.problems.append(
+                        f"compressed block at byte {pos} announces {announced} from {n} compressed bytes, more "
+                        f"than snappy can encode ({_SNAPPY_MAX_RATIO}x); rest of log skipped")
                     break
                 try:
                     block = bytes(cramjam.snappy.decompress_raw(mm[pos + 4 : pos + 4 + n]))

@@ -345,7 +345,11 @@ def _foxglove_fields(msg, compressed: bool) -> _Fields:
 
 def _json_fields(obj: dict, compressed: bool) -> _Fields:
     stamp = obj.get("timestamp") or {}
-    stamp_ns = stamp.get("sec", 0) * 1_000_000_000 + stamp.get("nsec", 0)
+    sec, nsec = stamp.get("sec", 0), stamp.get("nsec", 0)
+    # Checked before the arithmetic: a string "sec" times 10**9 is a gigabyte string, not a number.
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (sec, nsec)):
+        raise TypeError(f"timestamp sec and nsec must be integers, got {sec!r} and {nsec!r}")
+    stamp_ns = sec * 1_000_000_000 + nsec
     frame_id = obj.get("frame_id", "")
     if compressed:
         return _Fields(stamp_ns, frame_id, obj["format"], 0, 0, 0, obj["data"])
