@@ -123,7 +123,10 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
         name = run_name(init, seed, fraction)
         detector, origin = initial_detector(init, seed, model_config, pretext_dir)
         subset = train.subset(index).to(device)
-        result = fit(task, detector, subset, val, train_config, state_path=Path(out_dir) / f".{name}.state.pt",
+        # The training state lives beside the output folder, not in it: dvc repro deletes a stage's
+        # outputs before it runs, which would throw away what --resume needs after a kill.
+        state_path = Path(out_dir).parent / f".{Path(out_dir).name}.{name}.state.pt"
+        result = fit(task, detector, subset, val, train_config, state_path=state_path,
                      metrics_csv=Path(curves_dir) / f"{name}.csv", resume=resume, progress=progress)
         extractor_state, heads_state = split_state(detector)
         best = {k: v for k, v in result.best_metrics.items() if k not in ("epoch", "seconds", "lr")}

@@ -8,9 +8,13 @@ where its pixels are, so later stages can filter without touching the pixels.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import json
 import os
+import re
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -21,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import imaging, schema
-from pipeline.errors import InputError
+from pipeline.errors import InputError, PipelineError
 
 SHARD_DIR = "shards"
 INDEX_FILE = "index.parquet"
@@ -40,41 +44,179 @@ def _publishable(path: Path) -> None:
     os.chmod(path, mode & ~_umask())
 
 
+class OutputError(PipelineError, OSError):
+    """An output could not be written (disk full, permission denied, ...); what was there is kept.
+
+    Also an OSError (same errno), so callers that catch OSError still do."""
+
+    def __init__(self, path: str | Path, exc: OSError):
+        OSError.__init__(self, exc.errno, exc.strerror or str(exc), str(path))
+        self.path = Path(path)
+
+    def __str__(self) -> str:
+        return f"cannot write {self.path}: {self.strerror}; its previous content is left as it was"
+
+
+# Temporaries are ``.<name>.<pid>.<8 random chars>.tmp`` beside their output (the pid: a later
+# run can tell a killed run's leftovers from a live writer's); a directory's previous content is
+# ``.<name>.old-<pid>`` for a moment where the platform cannot swap two directories atomically.
+def _temp_prefix(out: Path) -> str:
+    return f".{out.name}.{os.getpid()}."
+
+
+def _stale_pattern(out: Path) -> re.Pattern:
+    return re.compile(rf"\.{re.escape(out.name)}\.(?:(\d+)\.[a-z0-9_]{{8}}\.tmp|old-(\d+))")
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process has no write to ``out`` open yet
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+def remove_stale(out: str | Path) -> list[Path]:
+    """Remove what a killed run (SIGKILL, power loss) left beside ``out``: temporaries and a
+    backup of the previous directory. A backup is put back first when ``out`` itself is missing
+    (the run died between its two renames). Returns the entries removed or restored."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    pattern = _stale_pattern(out)
+    found = []
+    for entry in sorted(out.parent.iterdir()):
+        m = pattern.fullmatch(entry.name)
+        if m is None or _alive(int(m.group(1) or m.group(2))):
+            continue
+        found.append(entry)
+        if m.group(2) is not None and not (out.exists() or out.is_symlink()):
+            os.replace(entry, out)
+        else:
+            _remove(entry)
+    return found
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic step (Linux renameat2 RENAME_EXCHANGE); False
+    where the platform or file system cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    libc = ctypes.CDLL(None, use_errno=True)
+    renameat2 = getattr(libc, "renameat2", None)
+    if renameat2 is None:
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _output_error(out: Path, tmp: Path, exc: OSError) -> OutputError | None:
+    """The OSError of a write into ``tmp`` (the temporary of ``out``) as an OutputError naming
+    ``out``; None for errors about other files (an unreadable input is not an output problem)."""
+    if isinstance(exc, OutputError):
+        return None
+    name = exc.filename
+    if name is None:
+        # File objects' write / flush / close give no file name: a full disk or quota is ours.
+        return OutputError(out, exc) if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS) else None
+    try:
+        rel = Path(os.fsdecode(name)).resolve().relative_to(tmp.resolve())
+    except ValueError:
+        return None
+    return OutputError(out / rel if str(rel) != "." and tmp.is_dir() else out, exc)
+
+
 @contextlib.contextmanager
 def atomic_dir(out: str | Path) -> Iterator[Path]:
     """Yield a fresh temporary directory beside ``out``; on success it replaces ``out``.
 
-    On any failure the temporary directory is removed and ``out`` is left as it was.
+    On any failure the temporary directory is removed and ``out`` is left as it was; a write
+    that fails for lack of space or permission raises :class:`OutputError` naming ``out``.
+    What a killed run left beside ``out`` is cleaned up first (:func:`remove_stale`).
     """
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:
-        yield tmp
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale(out)
+        tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=_temp_prefix(out), suffix=".tmp"))
+    except OSError as exc:
+        raise OutputError(out, exc) from exc
+    try:
+        try:
+            yield tmp
+        except OSError as exc:
+            wrapped = _output_error(out, tmp, exc)
+            if wrapped is None:
+                raise
+            raise wrapped from exc
+        try:
+            _publishable(tmp)
+            if out.is_dir() and not out.is_symlink() and _exchange(tmp, out):
+                _remove(tmp)  # now the previous content
+                return
+            old = None
+            if out.exists() or out.is_symlink():
+                old = out.with_name(f".{out.name}.old-{os.getpid()}")
+                os.replace(out, old)
+            try:
+                os.replace(tmp, out)
+            except BaseException:
+                if old is not None:
+                    os.replace(old, out)
+                raise
+            if old is not None:
+                _remove(old)
+        except OSError as exc:
+            raise OutputError(out, exc) from exc
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _remove(tmp)
         raise
-    old = None
-    if out.exists() or out.is_symlink():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-    _publishable(tmp)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
 
 
 @contextlib.contextmanager
 def atomic_file(out: str | Path, mode: str = "wb") -> Iterator:
-    """Open a temporary file beside ``out``; it replaces ``out`` only if the block succeeds."""
+    """Open a temporary file beside ``out``; it replaces ``out`` only if the block succeeds.
+
+    A write that fails for lack of space or permission raises :class:`OutputError` naming
+    ``out`` (and removes the temporary); ``out`` keeps its previous content."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-        _publishable(Path(tmp))
-        os.replace(tmp, out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale(out)
+        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=_temp_prefix(out), suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(out, exc) from exc
+    try:
+        try:
+            with os.fdopen(fd, mode) as f:
+                yield f
+        except OSError as exc:
+            wrapped = _output_error(out, Path(tmp), exc)
+            if wrapped is None:
+                raise
+            raise wrapped from exc
+        try:
+            _publishable(Path(tmp))
+            os.replace(tmp, out)
+        except OSError as exc:
+            raise OutputError(out, exc) from exc
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
