@@ -236,8 +236,13 @@ stages:
       --splits data/splits --curves metrics/finetuned --pretext metrics/pretext --audit reports/refine/audit.json
       --quality reports/prelabel/quality.json --split-summary reports/split/summary.json
       --markdown metrics/results.md --plots metrics/plots --html reports/index.html
+      --detect reports/detect/metrics.json reports/detect/real.json --overlays reports/detect/demo reports/detect/real
     deps:
       - metrics/results.json
+      - reports/detect/metrics.json
+      - reports/detect/real.json
+      - reports/detect/demo
+      - reports/detect/real
       - metrics/predictions.parquet
       - data/splits
       - metrics/finetuned
@@ -255,33 +260,21 @@ stages:
       - reports/index.html
       - reports/figures
 
-  export:
-    desc: The detector chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
-    cmd: python -m pipeline export --results metrics/results.json --out models/ball_detector.onnx --card models/model_card.md
+  detect-demo:
+    desc: Full-frame detection with the chosen model on the demo's test-split frames; overlays and full-frame AP
+    cmd: >-
+      python -m pipeline detect --chosen metrics/results.json --input data/frames
+      --manifest data/splits/manifest.csv --split test --labels data/labels/refined/labels.parquet
+      --out reports/detect/demo --draw --metrics reports/detect/metrics.json --name "demo test frames"
     deps:
       - metrics/results.json
       - models/finetuned
-      - pipeline/export.py
-      - pipeline/models
-    params:
-      - export
-    outs:
-      - models/ball_detector.onnx
-      - models/model_card.md
-
-  detect-demo:
-    desc: Full-frame detection with the exported model on the demo's test-split frames; overlays and full-frame AP
-    cmd: >-
-      python -m pipeline detect --model models/ball_detector.onnx --input data/frames
-      --manifest data/splits/manifest.csv --split test --labels data/labels/refined/labels.parquet
-      --out reports/detect/demo --draw --metrics reports/detect/metrics.json
-    deps:
-      - models/ball_detector.onnx
       - data/frames
       - data/splits
       - data/labels/refined
       - pipeline/detect.py
       - pipeline/proposals.py
+      - pipeline/labelers/classical.py
       - pipeline/patches.py
       - pipeline/metrics.py
     params:
@@ -292,6 +285,50 @@ stages:
     metrics:
       - reports/detect/metrics.json:
           cache: false
+
+  detect-real:
+    desc: The same on real labelled frames (detect.real_images / real_labels, RoboEireann by default; skipped where absent)
+    cmd: >-
+      python -m pipeline detect --chosen metrics/results.json --input ${detect.real_images}
+      --labels ${detect.real_labels} --out reports/detect/real --draw --metrics reports/detect/real.json
+      --name "${detect.real_name}" --skip-missing
+    deps:
+      - metrics/results.json
+      - models/finetuned
+      - pipeline/detect.py
+      - pipeline/proposals.py
+      - pipeline/labelers/classical.py
+      - pipeline/patches.py
+      - pipeline/metrics.py
+      - pipeline/refine.py
+    params:
+      - detect
+      - patches.ball_share
+      - refine.class_map
+      - refine.yolo_names
+    outs:
+      - reports/detect/real
+    metrics:
+      - reports/detect/real.json:
+          cache: false
+
+  export:
+    desc: The detector chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
+    cmd: >-
+      python -m pipeline export --results metrics/results.json --out models/ball_detector.onnx
+      --card models/model_card.md --detect reports/detect/metrics.json reports/detect/real.json
+    deps:
+      - metrics/results.json
+      - models/finetuned
+      - reports/detect/metrics.json
+      - reports/detect/real.json
+      - pipeline/export.py
+      - pipeline/models
+    params:
+      - export
+    outs:
+      - models/ball_detector.onnx
+      - models/model_card.md
 
 plots:
   - val_loss_by_init:

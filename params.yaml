@@ -129,8 +129,14 @@ detect:                  # full-frame detection with the patch model
   score_threshold: 0.1   # kept in detections.parquet (low: AP integrates over scores)
   draw_threshold: 0.5    # drawn on overlays
   nms_iou: 0.3           # circle IoU; a circle holding another's centre is suppressed too
+  refine_passes: 1       # re-cut each detection's window around its circle at the trained scale, score again
   batch_size: 64
   every_nth: 1           # logs / videos: every Nth upper frame (extract's rule; 20 = the frames store's ids)
+  # Real labelled frames (images + any annotation export) that stage detect-real scores the chosen
+  # model on; skipped, not failed, where the paths are absent. Point them at your own set.
+  real_name: RoboEireann
+  real_images: ../shared/data/spl-roboeireann/images
+  real_labels: ../shared/data/spl-roboeireann/labels
 
 export:
   opset: 17

@@ -4,7 +4,9 @@ print a summary). The cores live in their own modules and never parse arguments.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from pipeline.errors import PipelineError
@@ -186,13 +188,17 @@ def _report(args: argparse.Namespace) -> None:
 
     result = write_report(Path(args.results), Path(args.predictions), Path(args.splits), Path(args.curves),
                           Path(args.audit), Path(args.quality), Path(args.split_summary), Path(args.markdown),
-                          Path(args.plots), Path(args.html), pretext_dir=Path(args.pretext) if args.pretext else None)
+                          Path(args.plots), Path(args.html), pretext_dir=Path(args.pretext) if args.pretext else None,
+                          detect_metrics=args.detect or [], overlays=args.overlays or [])
     print(result.text())
 
 
 def _detect(args: argparse.Namespace) -> None:
+    from pipeline import store
     from pipeline.detect import DetectConfig, run_detect, split_frame_ids
+    from pipeline.export import best_checkpoint
     from pipeline.patches import PatchesConfig
+    from pipeline.refine import RefineConfig
 
     config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals,
                           "score_threshold": args.score_threshold, "every_nth": args.every_nth})
@@ -202,11 +208,24 @@ def _detect(args: argparse.Namespace) -> None:
         if not args.manifest:
             raise PipelineError("detect --split needs --manifest (the split stage's manifest.csv)")
         frame_ids = split_frame_ids(Path(args.manifest), args.split)
-    result = run_detect(Path(args.model), [Path(p) for p in args.input], Path(args.out), config,
+    missing = [p for p in [*args.input, *([args.labels] if args.labels else [])] if not Path(p).exists()]
+    if missing and args.skip_missing:
+        # An optional evaluation set (detect.real_images in dvc.yaml) that this machine lacks.
+        note = f"skipped: {', '.join(map(str, missing))} not present"
+        with store.atomic_dir(Path(args.out)) as tmp:
+            store.write_json(tmp / "summary.json", {"name": args.name, "skipped": note})
+        if args.metrics:
+            store.write_json(Path(args.metrics), {"name": args.name, "skipped": note})
+        print(f"detect: {note}")
+        return
+    model = Path(args.model) if args.model else best_checkpoint(Path(args.chosen))[0]
+    refine_config = stage_config(RefineConfig, args.params, "refine") if args.labels else None
+    result = run_detect(model, [Path(p) for p in args.input], Path(args.out), config,
                         ball_share=ball_share, draw_overlays=args.draw, video=args.video,
-                        labels=Path(args.labels) if args.labels else None, frame_ids=frame_ids,
+                        labels=Path(args.labels) if args.labels else None, refine_config=refine_config,
+                        frame_ids=frame_ids,
                         metrics_path=Path(args.metrics) if args.metrics else None, fps=args.fps,
-                        progress=not args.quiet)
+                        progress=not args.quiet, name=args.name)
     print(result.summary())
 
 
@@ -215,7 +234,7 @@ def _export(args: argparse.Namespace) -> None:
 
     config = stage_config(ExportConfig, args.params, "export", {"opset": args.opset})
     result = export(Path(args.results), Path(args.out), Path(args.card), config,
-                    Path(args.torchscript) if args.torchscript else None)
+                    Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [])
     print(result.summary())
 
 
@@ -391,13 +410,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", required=True, help="Markdown tables (metrics/results.md)")
     p.add_argument("--plots", required=True, help="folder of plot data for dvc plots (metrics/plots)")
     p.add_argument("--html", required=True, help="the HTML report (reports/index.html); figures beside it")
+    p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics): "
+                                                               "the report's first section")
+    p.add_argument("--overlays", nargs="+", metavar="DIR", help="detect output folders whose overlays to show")
     p.set_defaults(run=_report)
 
     p = sub.add_parser("detect", help="full-frame ball detection with the patch model (+ overlays, full-frame AP)",
                        description="Generate ball candidates on every frame (logs, videos, image folders or a "
                                    "frames store), classify and regress them with the model in batches, merge "
                                    "with NMS; write detections.parquet, frames.csv, summary.json, optional overlays.")
-    p.add_argument("--model", required=True, help="detector checkpoint (.pt) or exported model (.onnx)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", help="detector checkpoint (.pt) or exported model (.onnx)")
+    which.add_argument("--chosen", metavar="RESULTS", help="the checkpoint the evaluate stage chose on validation "
+                                                           "(best.checkpoint of its results.json)")
     p.add_argument("--input", required=True, nargs="+", metavar="PATH",
                    help="logs / videos / image folders / frames stores")
     p.add_argument("--out", required=True, help="output folder (replaced atomically)")
@@ -407,10 +432,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--draw", action="store_true", help="write overlays/<frame id>.png (truth in cyan with --labels)")
     p.add_argument("--video", action="store_true", help="write video/<source>_<camera>.mp4 (mp4v)")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate of --video (default: %(default)s)")
-    p.add_argument("--labels", help="labels Parquet (LABELS schema): full-frame AP@0.5 and mAP@0.70:0.95")
+    p.add_argument("--labels", help="labels Parquet (LABELS schema) or an annotation export (CVAT, COCO, YOLO, "
+                                    "Label Studio; classes through refine.class_map): full-frame AP@0.5 and "
+                                    "mAP@0.70:0.95 over the labelled frames")
     p.add_argument("--manifest", help="split manifest.csv, with --split: only that split's frames")
     p.add_argument("--split", choices=["train", "val", "test"], help="only frames of this split (needs --manifest)")
     p.add_argument("--metrics", help="also write the full-frame AP here (JSON, for dvc metrics)")
+    p.add_argument("--name", help="what the frames are, for the report (default: the input paths)")
+    p.add_argument("--skip-missing", action="store_true",
+                   help="an absent --input or --labels path is not an error: write a 'skipped' summary and metrics")
     p.set_defaults(run=_detect)
 
     p = sub.add_parser("export", help="the validation-chosen detector -> ONNX (+ model card, optional TorchScript)",
@@ -422,18 +452,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")
     p.add_argument("--opset", type=int, help="override export.opset")
+    p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics), "
+                                                               "for the model card")
     p.set_defaults(run=_export)
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (a CI job cancelled, ``kill``), raised like Ctrl-C so the atomic writes in flight
+    remove their temporaries (Python's default for SIGTERM is to die on the spot)."""
+
+
+def _terminate(signum, frame) -> None:
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         args.run(args)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except OSError as exc:  # disk full, permission denied, ... outside pipeline.store: no traceback either
+        where = " -> ".join(str(p) for p in (exc.filename, exc.filename2) if p is not None)
+        print(f"error: {where + ': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:
         print("interrupted; outputs left as they were", file=sys.stderr)
-        return 130
+        return 128 + signal.SIGTERM if isinstance(exc, _Terminated) else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0

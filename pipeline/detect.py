@@ -28,11 +28,11 @@ import pandas as pd
 from pipeline import logs, metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.imaging import FrameError
-from pipeline.patches import _crop
-from pipeline.proposals import DetectConfig, make_generator
+from pipeline.patches import _crop, ball_window
+from pipeline.proposals import MIN_SIDE, DetectConfig, make_generator
 
 __all__ = ["DetectConfig", "DetectResult", "OnnxScorer", "TorchScorer", "detect_frames", "frame_ap", "iter_frames",
-           "load_scorer", "run_detect", "split_frame_ids"]
+           "load_scorer", "run_detect", "split_frame_ids", "FrameTruth"]
 
 Frame = tuple[dict, np.ndarray]
 
@@ -187,8 +187,9 @@ def circle_nms(circles: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarra
     return np.array(keep, np.int64)
 
 
-def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
-    """The detections of one frame as columns (cx, cy, r, score, window_x/y/size), best first."""
+def score_windows(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
+    """One pass: the windows through the model, circles in frame pixels, score threshold, NMS;
+    columns (cx, cy, r, score, window_x/y/size), best first."""
     size = scorer.patch_size
     windows = np.asarray(windows, np.float64).reshape(-1, 3)
     probs, xyrs = [], []
@@ -204,6 +205,32 @@ def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectCon
     keep = keep[circle_nms(circles[keep], prob[keep], config.nms_iou)]
     return {"cx": circles[keep, 0], "cy": circles[keep, 1], "r": circles[keep, 2], "score": prob[keep],
             "window_x": windows[keep, 0], "window_y": windows[keep, 1], "window_size": side[keep]}
+
+
+def recentred_windows(found: dict[str, np.ndarray], width: int, height: int, ball_share: float) -> np.ndarray:
+    """Windows (K, 3) around detected circles as training placed positives around balls: centred,
+    side = 2 r / ``ball_share``."""
+    sides = np.clip(2.0 * np.maximum(found["r"], 1.0) / ball_share, MIN_SIDE, max(width, height))
+    return np.array([(*ball_window(cx, cy, s, width, height), s)
+                     for cx, cy, s in zip(found["cx"].tolist(), found["cy"].tolist(), sides.tolist())],
+                    np.float64).reshape(-1, 3)
+
+
+def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig,
+                 ball_share: float = 0.5) -> dict[str, np.ndarray]:
+    """The detections of one frame (see :func:`score_windows`). Then ``config.refine_passes``
+    times: each detection's window re-cut around its predicted circle at the trained scale and
+    scored again. A proposal rarely frames the ball as training did (off-centre, wrong scale);
+    re-centred, the model sees it as it learnt it, and its circle and probability improve
+    (RoboEireann full-frame AP@0.5 0.089 -> 0.146 with the demo model; a second pass overshot on
+    the demo)."""
+    found = score_windows(scorer, rgb, windows, config)
+    height, width = rgb.shape[:2]
+    for _ in range(config.refine_passes):
+        if len(found["score"]) == 0:
+            break
+        found = score_windows(scorer, rgb, recentred_windows(found, width, height, ball_share), config)
+    return found
 
 
 @dataclass
@@ -250,7 +277,7 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
         start = time.perf_counter()
         height, width = rgb.shape[:2]
         windows = generator(rgb)
-        found = detect_frame(scorer, rgb, windows, config)
+        found = detect_frame(scorer, rgb, windows, config, ball_share)
         seconds = time.perf_counter() - start
         cx, cy, r = found["cx"], found["cy"], found["r"]
         table = pd.DataFrame({
@@ -285,6 +312,69 @@ def label_circles(labels: pd.DataFrame) -> pd.DataFrame:
     b[no_circle, 6] = ((b[no_circle, 2] - b[no_circle, 0]) + (b[no_circle, 3] - b[no_circle, 1])) / 4
     return pd.DataFrame({"frame_id": balls["frame_id"].astype(str).to_numpy(), "cx": b[:, 4], "cy": b[:, 5],
                          "r": b[:, 6]})
+
+
+class FrameTruth:
+    """The labelled balls of the frames detected on, from a LABELS Parquet table (by frame id) or
+    from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``refine`` imports, the
+    same class map), whose images are matched to frames as they are read by the longest
+    unambiguous tail of the frame's path, as ``import-labels`` matches them. With an export only
+    the matched frames count in the AP: a frame without an annotation entry is unknown, not empty."""
+
+    def __init__(self, path: str | Path, refine_config=None):
+        from pipeline.refine import RefineConfig
+
+        self.path = Path(path)
+        self.config = refine_config or RefineConfig()
+        self.images = None
+        if self.path.is_file() and self.path.suffix == ".parquet":
+            self._table = store.read_table(self.path, schema.LABELS)
+            self._ids = set(self._table["frame_id"])
+            return
+        if not self.path.exists():
+            raise InputError(self.path, "no such labels file or annotation export")
+        from pipeline import annotations
+        from pipeline.refine import frame_finder
+
+        self.images = annotations.read(self.path, dict(enumerate(self.config.yolo_names)))
+        if not self.images:
+            raise InputError(self.path, "the annotation export holds no images")
+        self._find = frame_finder(pd.DataFrame({"original_name": [im.name for im in self.images],
+                                                "frame_id": [str(i) for i in range(len(self.images))]}))
+        self._rows: list[dict] = []
+        self._ids: set[str] = set()
+        self._table = None
+
+    def follow(self, frames: Iterable[Frame]) -> Iterator[Frame]:
+        """Pass the frames through, matching each to its annotation entry (exports only)."""
+        from pipeline.refine import export_rows
+
+        for meta, rgb in frames:
+            if self.images is not None and meta["frame_id"] not in self._ids:
+                name = meta.get("original_name") or meta["frame_id"]
+                hit = self._find(str(name))
+                if hit is not None:
+                    k = int(hit["frame_id"])
+                    self._rows += export_rows([(f"image #{k} {self.images[k].name!r}", self.images[k], meta)],
+                                              self.path, self.config, "export")
+                    self._ids.add(meta["frame_id"])
+                    self._table = None
+            yield meta, rgb
+
+    def table(self) -> pd.DataFrame:
+        if self._table is None:
+            self._table = pd.DataFrame(self._rows, columns=schema.LABELS.names)
+        return self._table
+
+    def labelled_frames(self, frame_ids: Iterable[str]) -> list[str]:
+        """The frames that count: all of them for a LABELS table (a reviewed frame without balls
+        has no rows), the matched ones for an export."""
+        return list(frame_ids) if self.images is None else [f for f in frame_ids if f in self._ids]
+
+    def circles(self, frame_id: str) -> pd.DataFrame:
+        """The frame's labelled ball circles (empty when it has none)."""
+        table = self.table()
+        return label_circles(table[table["frame_id"] == frame_id])
 
 
 def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable[str] | None = None,
@@ -347,10 +437,10 @@ class _Drawer:
     """Overlay PNGs (``overlays/<frame id>.png``) and, with ``video``, one MP4 per source and
     camera (``video/<source>_<camera>.mp4``, mp4v; frame sizes differ between cameras)."""
 
-    def __init__(self, out: Path, truth: pd.DataFrame | None, threshold: float, pngs: bool, video: bool,
-                 fps: float = 10.0):
+    def __init__(self, out: Path, truth: Callable[[str], pd.DataFrame | None] | None, threshold: float, pngs: bool,
+                 video: bool, fps: float = 10.0):
         self.out, self.threshold, self.pngs, self.video, self.fps = out, threshold, pngs, video, fps
-        self.truth = None if truth is None else {k: g for k, g in truth.groupby("frame_id", sort=False)}
+        self.truth = truth
         self.writers: dict[str, cv2.VideoWriter] = {}
         if pngs:
             (out / "overlays").mkdir(parents=True, exist_ok=True)
@@ -358,8 +448,7 @@ class _Drawer:
             (out / "video").mkdir(parents=True, exist_ok=True)
 
     def __call__(self, meta: dict, rgb: np.ndarray, table: pd.DataFrame) -> None:
-        truth = None if self.truth is None else self.truth.get(meta["frame_id"], label_circles(pd.DataFrame(
-            columns=schema.LABELS.names)))
+        truth = None if self.truth is None else self.truth(meta["frame_id"])
         bgr = cv2.cvtColor(draw(rgb, table, truth, self.threshold), cv2.COLOR_RGB2BGR)
         if self.pngs:
             ok, buf = cv2.imencode(".png", bgr)
@@ -379,19 +468,20 @@ class _Drawer:
 
 def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, config: DetectConfig, *,
                ball_share: float = 0.5, draw_overlays: bool = False, video: bool = False,
-               labels: str | Path | None = None, frame_ids: Iterable[str] | None = None,
-               metrics_path: str | Path | None = None, fps: float = 10.0, progress: bool = True) -> DetectResult:
+               labels: str | Path | None = None, refine_config=None, frame_ids: Iterable[str] | None = None,
+               metrics_path: str | Path | None = None, fps: float = 10.0, progress: bool = True,
+               name: str | None = None) -> DetectResult:
     """The ``detect`` command's core: ``out/detections.parquet`` (schema.DETECTIONS),
     ``out/frames.csv`` (candidates and detections per frame), ``out/summary.json``; with
     ``draw_overlays`` ``out/overlays/*.png``, with ``video`` ``out/video/*.mp4``; with ``labels``
-    (a LABELS table) the full-frame AP, in the summary and at ``metrics_path``. ``out`` is
+    (a LABELS Parquet table, or an annotation export read through ``refine_config``: see
+    :class:`FrameTruth`) the full-frame AP over the labelled frames, in the summary and at
+    ``metrics_path``. ``out`` is
     replaced atomically."""
     from tqdm import tqdm
 
     scorer = load_scorer(model)
-    truth_table = None
-    if labels is not None:
-        truth_table = store.read_table(labels, schema.LABELS)
+    truth = None if labels is None else FrameTruth(labels, refine_config)
     for p in inputs:
         if not Path(p).exists():
             raise InputError(p, "no such file or folder")
@@ -399,10 +489,12 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
     with store.atomic_dir(out) as tmp:
         drawer = None
         if draw_overlays or video:
-            drawer = _Drawer(tmp, None if truth_table is None else label_circles(truth_table), config.draw_threshold,
+            drawer = _Drawer(tmp, truth.circles if truth is not None else None, config.draw_threshold,
                              draw_overlays, video, fps)
-        frames = tqdm(iter_frames(inputs, config.every_nth, frame_ids, problems), desc="detect", unit="frame",
-                      disable=None if progress else True)
+        frames = iter_frames(inputs, config.every_nth, frame_ids, problems)
+        if truth is not None:
+            frames = truth.follow(frames)
+        frames = tqdm(frames, desc="detect", unit="frame", disable=None if progress else True)
         try:
             result = detect_frames(scorer, frames, config, ball_share=ball_share, on_frame=drawer)
         finally:
@@ -412,12 +504,19 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
             raise InputError(inputs[0], "no frames to detect on" + (" (none of the selected frame ids)"
                                                                      if frame_ids is not None else ""))
         result.problems = problems
-        if truth_table is not None:
-            result.metrics = frame_ap(result.detections, truth_table, result.frames["frame_id"])
+        if truth is not None:
+            labelled = truth.labelled_frames(result.frames["frame_id"])
+            if not labelled:
+                raise InputError(labels, "labels none of the frames detected on (frames are matched by frame id, "
+                                         "or for an annotation export by their path or file name)")
+            result.metrics = {**frame_ap(result.detections, truth.table(), labelled),
+                              "frames_processed": len(result.frames), "labels": str(labels)}
         store.write_table(tmp / "detections.parquet", result.detections, schema.DETECTIONS)
         result.frames.to_csv(tmp / "frames.csv", index=False)
         f = result.frames
-        summary = {"model": str(model), "inputs": [str(p) for p in inputs], "generator": result.generator,
+        name = name or ", ".join(map(str, inputs))
+        summary = {"name": name, "model": str(model), "inputs": [str(p) for p in inputs],
+                   "generator": result.generator,
                    "frames": len(f), "detections": len(result.detections),
                    "candidates_per_frame": {"mean": float(f["candidates"].mean()), "min": int(f["candidates"].min()),
                                             "max": int(f["candidates"].max())},
@@ -427,10 +526,53 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
             summary = {"full_frame": result.metrics, **summary}
         store.write_json(tmp / "summary.json", _finite(summary))
     if metrics_path is not None and result.metrics is not None:
-        store.write_json(metrics_path, _finite({"full_frame": result.metrics, "generator": result.generator,
-                                                "frames": len(result.frames),
+        store.write_json(metrics_path, _finite({"name": name, "model": str(model), "full_frame": result.metrics,
+                                                "generator": result.generator, "frames": len(result.frames),
                                                 "candidates_per_frame": summary["candidates_per_frame"]}))
     return result
+
+
+def read_detect_metrics(paths: Iterable[str | Path]) -> list[dict]:
+    """The ``--metrics`` files of detect runs (missing files left out), for the report and the
+    model card: each ``{"name", "full_frame": frame_ap's dict, ...}`` or ``{"name", "skipped"}``."""
+    import json
+
+    out = []
+    for path in paths:
+        path = Path(path)
+        if not path.is_file():
+            continue
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"not a detect metrics JSON file ({exc})") from None
+        if not isinstance(entry, dict) or not ("full_frame" in entry or "skipped" in entry):
+            raise InputError(path, "not a detect metrics file (no full_frame or skipped entry)")
+        out.append({"name": entry.get("name") or path.stem, **entry})
+    return out
+
+
+FULL_FRAME_HEADER = ["frames", "labelled frames", "balls", "AP@0.5", "AP@0.75", "mAP@0.70:0.95", "proposals",
+                     "candidates / frame"]
+
+
+def full_frame_rows(entries: list[dict]) -> list[list[str]]:
+    """One row per detect run (name first, then :data:`FULL_FRAME_HEADER`), for tables."""
+    rows = []
+    for e in entries:
+        if "full_frame" not in e:
+            rows.append([e["name"], e.get("skipped", "not run"), *[""] * (len(FULL_FRAME_HEADER) - 1)])
+            continue
+        m = e["full_frame"]
+        cands = e.get("candidates_per_frame") or {}
+        rows.append([e["name"], str(m.get("frames_processed", e.get("frames", "?"))), str(m.get("frames", "?")),
+                     str(m.get("balls", "?")), _fmt3(m.get("ap50")), _fmt3(m.get("ap75")), _fmt3(m.get("map_70_95")),
+                     str(e.get("generator", "?")), f"{cands.get('mean', float('nan')):.1f}"])
+    return rows
+
+
+def _fmt3(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
 
 
 def _finite(value):

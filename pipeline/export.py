@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from pipeline import store
+from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.errors import InputError
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector
 
@@ -156,9 +157,11 @@ class ExportResult:
 
 
 def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Path, config: ExportConfig,
-           torchscript_path: str | Path | None = None, seed: int = 0) -> ExportResult:
+           torchscript_path: str | Path | None = None, seed: int = 0,
+           detect_metrics: list[str | Path] = ()) -> ExportResult:
     """Export the validation-chosen detector; every output is written atomically, the ONNX file
-    only after it passed the parity check."""
+    only after it passed the parity check. ``detect_metrics``: full-frame AP files of the detect
+    stages, for the model card."""
     checkpoint, results = best_checkpoint(results_json)
     detector = load_detector(checkpoint)
     best = results["best"]
@@ -180,7 +183,8 @@ def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Pat
             traced = torch.jit.trace(Deployed(detector), torch.from_numpy(patches[:2]))
             with store.atomic_file(ts) as f:
                 torch.jit.save(traced, f)
-    card = model_card(checkpoint, results, detector, Path(onnx_path), diff, config, ts)
+    card = model_card(checkpoint, results, detector, Path(onnx_path), diff, config, ts,
+                      read_detect_metrics(detect_metrics))
     with store.atomic_file(card_path, "w") as f:
         f.write(card)
     return ExportResult(checkpoint, Path(onnx_path), Path(card_path), ts, diff, len(data))
@@ -193,7 +197,7 @@ def _num(v, digits: int = 3) -> str:
 
 
 def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_path: Path, diff: float,
-               config: ExportConfig, torchscript: Path | None = None, full_frame: dict | None = None) -> str:
+               config: ExportConfig, torchscript: Path | None = None, full_frame: list[dict] | None = None) -> str:
     """The model card (Markdown): what the model is, what it was trained on, how well it does,
     its input / output contract and how to run it."""
     from pipeline.models import count_parameters
@@ -222,11 +226,13 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         f"({_num(protocol.get('negatives_per_ball'), 2)} negatives per ball)", "",
         "## Metrics", "",
     ]
-    if full_frame:
-        lines += ["Full-frame (one image per frame, circle IoU; independent of how negatives are sampled):", "",
-                  "| AP@0.5 | mAP@0.70:0.95 | frames | balls |", "|---|---|---|---|",
-                  f"| {_num(full_frame.get('ap50'))} | {_num(full_frame.get('map_70_95'))} | "
-                  f"{full_frame.get('frames', '?')} | {full_frame.get('balls', '?')} |", ""]
+    rows = full_frame_rows(full_frame or [])
+    if rows:
+        lines += ["Full-frame ball detection (`python -m pipeline detect`: classical proposals, this model, NMS; "
+                  "one image per frame, circle IoU). The number to judge the model by: unlike the patch metrics "
+                  "it does not depend on how negatives were sampled.", "",
+                  "| set | " + " | ".join(FULL_FRAME_HEADER) + " |", "|---" * (len(FULL_FRAME_HEADER) + 1) + "|",
+                  *["| " + " | ".join(r) + " |" for r in rows], ""]
     else:
         lines += ["Full-frame AP: run `python -m pipeline detect ... --labels` (below); the patch metrics below "
                   "depend on how the test negatives were sampled.", ""]

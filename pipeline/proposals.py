@@ -23,10 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
-from pipeline.labelers.classical import ClassicalConfig, _chroma, _fit_field
+from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
 from pipeline.patches import ball_window, hard_candidates
 
 GENERATORS = ("classical", "sliding")
@@ -45,8 +44,13 @@ class DetectConfig:
     score_threshold: float = 0.1  # detections kept in the table (low: AP integrates over scores)
     draw_threshold: float = 0.5  # detections drawn on overlays
     nms_iou: float = 0.3  # circle IoU above which the weaker of two detections is dropped
+    refine_passes: int = 1  # detections re-cut around their circle at the trained scale and re-scored
     batch_size: int = 64  # patches per model call
     every_nth: int = 1  # logs / videos: every Nth upper image (and the lower after it), as extract does
+    # The labelled real frames stage detect-real scores the chosen model on (skipped when absent).
+    real_name: str = "RoboEireann"
+    real_images: str = "../shared/data/spl-roboeireann/images"
+    real_labels: str = "../shared/data/spl-roboeireann/labels"
 
     def validate(self) -> list[str]:
         problems = []
@@ -65,6 +69,8 @@ class DetectConfig:
                 problems.append(f"{name}: must be in 0..1, got {getattr(self, name)}")
         if not 0 < self.nms_iou <= 1:
             problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
+        if not 0 <= self.refine_passes <= 5:
+            problems.append(f"refine_passes: must be in 0..5, got {self.refine_passes}")
         if self.batch_size < 1:
             problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
         if self.every_nth < 1:
@@ -97,51 +103,31 @@ class ClassicalProposals:
         self.max_candidates = max_candidates
         self.ball_share = ball_share
         self.cfg = classical or ClassicalConfig()
+        self.labeller = ClassicalLabeller(self.cfg)
 
     def blobs(self, rgb: np.ndarray) -> np.ndarray:
         """Candidate balls (N, 3: cx, cy, r in frame pixels), strongest evidence first."""
-        cfg = self.cfg
-        height, width = rgb.shape[:2]
         n_blobs = max(1, math.ceil(self.max_candidates / len(self.scales)))
         log_blobs = hard_candidates(rgb, limit=4 * n_blobs)
-        scale = max(1.0, width / cfg.work_width)
-        w, h = max(8, int(round(width / scale))), max(8, int(round(height / scale)))
-        small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), (w, h), interpolation=cv2.INTER_AREA)
-        sx, sy = width / w, height / h
-        s, r, g = _chroma(small)
-        fitted = _fit_field(s, r, g, cfg)
-        if not fitted.ok:
+        seg = segment(rgb, self.cfg)
+        if seg is None:
             return log_blobs[:n_blobs]
-        fmask = fitted.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
-        fclean = cv2.morphologyEx(fmask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(fclean, connectivity=4)
-        big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= 0.02 * w * h]
-        if not big:
-            return log_blobs[:n_blobs]
-        pts = np.column_stack(np.nonzero(np.isin(lab, big)))[:, ::-1].astype(np.int32)
-        region = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(region, cv2.convexHull(pts), 1)
-        region = cv2.dilate(region, np.ones((3, 3), np.uint8))
-        nonfield = ((1 - fmask) & region).astype(np.uint8)
-        dark = ((s < cfg.ball_dark_ratio * fitted.bright) & (nonfield > 0)).astype(np.uint8)
-        # Circle evidence: inscribed circles of the non-field blobs (distance-transform maxima).
-        dt = cv2.distanceTransform(nonfield, cv2.DIST_L2, 3)
-        peak = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt >= 0.8)
-        ys, xs = np.nonzero(peak)
-        vals = dt[ys, xs]
-        sc = (sx + sy) / 2
-        near_dark = cv2.dilate(dark, np.ones((3, 3), np.uint8))[ys, xs] > 0
-        order = np.lexsort((-vals, ~near_dark))  # dark evidence first, then larger circles
-        circles = np.stack([(xs + 0.5) * sx, (ys + 0.5) * sy, vals * sc], 1)[order]
-        circles = circles[circles[:, 2] <= 1.3 * cfg.max_ball_radius]
-        with_dark = near_dark[order][: len(circles)]
-        # LoG blobs (dark or white spots) on the field only.
-        lx = np.clip((log_blobs[:, 0] / sx).astype(int), 0, w - 1)
-        ly = np.clip((log_blobs[:, 1] / sy).astype(int), 0, h - 1)
-        on_field = log_blobs[region[ly, lx] > 0]
-        ranked = np.concatenate([circles[with_dark], on_field, circles[~with_dark]])
+        rgb = np.ascontiguousarray(rgb, np.uint8)
+        scored, unscored = [], []
+        for cx, cy, rr in ball_candidates(seg, self.cfg, n_blobs):
+            d = self.labeller.ball_evidence(rgb, cx, cy, max(rr, self.cfg.min_ball_radius), seg.field)
+            if d is None:
+                unscored.append((cx, cy, rr))
+            else:
+                (scored if d.score > 0 else unscored).append((d.score, d.cx, d.cy, d.r))
+        scored.sort(key=lambda c: -c[0])  # stable: equal scores keep the larger-circle-first order
+        unscored = [c[1:] if len(c) == 4 else c for c in unscored]
+        lx = np.clip((log_blobs[:, 0] / seg.sx).astype(int), 0, seg.region.shape[1] - 1)
+        ly = np.clip((log_blobs[:, 1] / seg.sy).astype(int), 0, seg.region.shape[0] - 1)
+        on_field = log_blobs[seg.region[ly, lx] > 0]
+        ranked = [c[1:] for c in scored] + on_field.tolist() + unscored
         kept: list[tuple[float, float, float]] = []
-        for cx, cy, rr in ranked.tolist():
+        for cx, cy, rr in ranked:
             if any((cx - a) ** 2 + (cy - b) ** 2 < (0.7 * max(rr, c)) ** 2 for a, b, c in kept):
                 continue
             kept.append((cx, cy, rr))

@@ -141,11 +141,10 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
     skipped = [str(w.message) for w in caught if issubclass(w.category, SkippedShapes)]
     if not images:
         raise InputError(refined_path, "the refined set holds no images")
-    find = _frame_finder(index)
-    class_map = {k.lower(): v for k, v in config.class_map.items()}
+    find = frame_finder(index)
     version = _content_hash(refined_path)
-    rows: list[dict] = []
     reviewed: dict[str, str] = {}
+    matched = []
     for i, image in enumerate(images):
         meta = find(image.name)
         where = f"image #{i} {image.name!r}"
@@ -156,19 +155,8 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
             raise InputError(refined_path, f"{where} and {reviewed[meta['frame_id']]!r} are the same frame "
                                            f"{meta['frame_id']}: duplicate image names")
         reviewed[meta["frame_id"]] = image.name
-        width, height = int(meta["width"]), int(meta["height"])
-        if image.width and image.height and (image.width, image.height) != (width, height):
-            raise InputError(refined_path, f"{where} is {image.width}x{image.height} in the export but "
-                                           f"{width}x{height} in the frames store (a resized export?)")
-        for j, box in enumerate(image.in_pixels(width, height)):
-            cls = class_map.get(box.label.lower())
-            if cls is None:
-                raise InputError(refined_path, f"{where}, box #{j}: unknown label {box.label!r}; map it in "
-                                               f"refine.class_map (known: {sorted(class_map)})")
-            if cls == IGNORE:
-                continue
-            rows.append(_refined_row(meta["frame_id"], cls, box, width, height, version, refined_path,
-                                     f"{where}, box #{j}"))
+        matched.append((where, image, meta))
+    rows = export_rows(matched, refined_path, config, version)
     labels = pd.DataFrame(rows, columns=schema.LABELS.names)
     frames = pd.DataFrame({"frame_id": list(reviewed), "status": "reviewed"})
     unreviewed = index.loc[~index["frame_id"].isin(reviewed), "frame_id"]
@@ -185,7 +173,30 @@ def import_labels(frames_dir: Path, pseudo: pd.DataFrame, refined_path: Path, co
     return ImportResult(labels, frames, totals, per_frame, skipped)
 
 
-def _frame_finder(index: pd.DataFrame):
+def export_rows(matched, path: Path, config: RefineConfig, version: str) -> list[dict]:
+    """LABELS rows of an export's images, each matched to its frame's metadata (``(where,
+    image, meta)``): boxes in pixels, labels through ``config.class_map`` (``ignore`` dropped),
+    balls with their circle. Raises InputError for a size mismatch, an unknown label or a box
+    outside its image."""
+    class_map = {k.lower(): v for k, v in config.class_map.items()}
+    rows: list[dict] = []
+    for where, image, meta in matched:
+        width, height = int(meta["width"]), int(meta["height"])
+        if image.width and image.height and (image.width, image.height) != (width, height):
+            raise InputError(path, f"{where} is {image.width}x{image.height} in the export but "
+                                   f"{width}x{height} in the frames store (a resized export?)")
+        for j, box in enumerate(image.in_pixels(width, height)):
+            cls = class_map.get(box.label.lower())
+            if cls is None:
+                raise InputError(path, f"{where}, box #{j}: unknown label {box.label!r}; map it in "
+                                       f"refine.class_map (known: {sorted(class_map)})")
+            if cls == IGNORE:
+                continue
+            rows.append(_refined_row(meta["frame_id"], cls, box, width, height, version, path, f"{where}, box #{j}"))
+    return rows
+
+
+def frame_finder(index: pd.DataFrame):
     """image name in an export -> the frame's metadata, or None. Exports name images by file
     name, by a path inside the dataset (``Train/img0.jpg``) or with a folder prefix of their own
     (``images/...``): the longest trailing part of the name's path (without extension) that

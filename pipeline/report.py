@@ -26,6 +26,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from pipeline import metrics, schema, store
+from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 
 # The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
 # tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.
@@ -369,6 +370,44 @@ def headline(results: dict) -> list[str]:
         lines.append(f"{init_name(init)}: F1 {fmt_interval(s.get('f1'))}, mAP@0.70–0.95 "
                      f"{fmt_interval(s.get('map_70_95'))}, IoU {fmt_interval(s.get('iou'))}")
     return lines
+
+
+def detection_section(entries: list[dict]) -> Section:
+    """Full-frame detection first: what a user of the model gets on whole camera frames."""
+    s = Section("Full-frame ball detection (the headline)")
+    s.p("The chosen model on whole frames: classical ball proposals, the patch model on each, NMS; scored "
+        "with COCO AP on circle IoU, one image per frame. Unlike the patch metrics below, this does not depend "
+        "on how the test negatives were sampled.")
+    rows = full_frame_rows(entries)
+    if rows:
+        s.table(Table(["set", *FULL_FRAME_HEADER], rows))
+    else:
+        s.p("No full-frame results yet: run the detect-demo / detect-real stages (dvc repro).")
+    return s
+
+
+def detection_headline(entries: list[dict]) -> list[str]:
+    lines = []
+    for e in entries:
+        m = e.get("full_frame")
+        if m:
+            lines.append(f"Full-frame ball AP@0.5 {_fmt(m.get('ap50'), 3)}, mAP@0.70–0.95 "
+                         f"{_fmt(m.get('map_70_95'), 3)} on {e['name']} ({m.get('frames', '?')} frames, "
+                         f"{m.get('balls', '?')} balls).")
+    return lines
+
+
+def overlay_items(folders: list[Path], per_folder: int = 6) -> list[dict]:
+    """Up to ``per_folder`` overlay PNGs of each detect output folder, evenly spread over its frames."""
+    items = []
+    for folder in folders:
+        files = sorted((Path(folder) / "overlays").glob("*.png"))
+        if not files:
+            continue
+        step = max(1, len(files) // per_folder)
+        for f in files[::step][:per_folder]:
+            items.append({"file": f, "patch_id": f.stem, "caption": f"{Path(folder).name}: {f.stem}"})
+    return items
 
 
 def stage_sections(audit: dict | None, quality: dict | None, split: dict | None) -> list[Section]:
@@ -748,15 +787,17 @@ _CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:1em auto
 table{border-collapse:collapse;margin:.8em 0;font-size:.85em}th,td{border:1px solid #bbb;padding:3px 7px;
 text-align:right}th:first-child,td:first-child{text-align:left}caption{text-align:left;font-style:italic;
 padding:2px 0}img.plot{max-width:100%;border:1px solid #ddd;margin:.4em 0}.gallery{display:flex;flex-wrap:wrap;
-gap:8px}.gallery figure{margin:0;font-size:.75em;text-align:center}.gallery img{image-rendering:pixelated}
-.headline li{margin:.2em 0}"""
+gap:8px}.gallery figure{margin:0;font-size:.75em;text-align:center}
+.gallery img{image-rendering:pixelated;max-width:400px}.headline li{margin:.2em 0}"""
 
 
 def render_html(title: str, headline_lines: list[str], sections: list[Section], figures: list[tuple[str, Path]],
-                extra_html: list[str], base: Path) -> str:
+                extra_html: list[str], base: Path, lead_html: list[str] = ()) -> str:
+    """The page: headline, the first section, ``lead_html``, the plots, the other sections, ``extra_html``."""
     body = [f"<h1>{_e(title)}</h1>", '<ul class="headline">'
             + "".join(f"<li>{_e(line)}</li>" for line in headline_lines) + "</ul>"]
     body += [section_html(s) for s in sections[:1]]
+    body += list(lead_html)
     if figures:
         body.append("<h2>Plots</h2>")
         for caption, path in figures:
@@ -792,13 +833,14 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                  audit_json: Path | None, quality_json: Path | None, split_summary_json: Path | None,
                  out_md: Path, plots_dir: Path, html_path: Path, figures_dir: Path | None = None,
                  pretext_dir: Path | None = None, data_note: str | None = None, per_gallery: int = 12,
-                 zoom: int = 4) -> ReportResult:
+                 zoom: int = 4, detect_metrics: list[Path] = (), overlays: list[Path] = ()) -> ReportResult:
     """Write ``out_md``, the plot data in ``plots_dir``, PNG figures and gallery patches in
     ``figures_dir`` (default ``<html dir>/figures``) and ``html_path``, which references them relatively.
 
     ``curves_dir`` holds ``<init>-<seed>/<run>.csv`` (per-epoch curves of fine-tuning),
     ``pretext_dir`` the pretext curves ``<task>.csv``; the audit / quality / split summary files
-    and the curves are optional (their sections say "not available").
+    and the curves are optional (their sections say "not available"). ``detect_metrics``: the
+    detect runs' full-frame AP files, the first section; ``overlays``: their output folders.
     """
     results = _load_json(results_json)
     if results is None:
@@ -809,9 +851,11 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     fractions = _fraction_keys(results)
     top = fractions[-1] if fractions else "1"
 
-    sections = study_sections(results, data_note)
+    detections = read_detect_metrics(detect_metrics)
+    sections = [detection_section(detections), *study_sections(results, data_note)]
+    lines = detection_headline(detections) + headline(results)
     title = "Self-supervised ball detection: the paper's tables and ours"
-    md = to_markdown(title, [Section("Headline").ul(headline(results)), *sections])
+    md = to_markdown(title, [Section("Headline").ul(lines), *sections])
     with store.atomic_file(out_md, "w") as f:
         f.write(md)
 
@@ -861,7 +905,11 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                           fn_note)]
     extra += [section_html(s) for s in stage_sections(_load_json(audit_json), _load_json(quality_json),
                                                       _load_json(split_summary_json))]
-    page = render_html(title, headline(results), sections, figures, extra, base)
+    shown = overlay_items([Path(o) for o in overlays])
+    lead = [gallery_html("Detections on whole frames", shown, base,
+                         "Orange: detections at p ≥ detect.draw_threshold with their score; cyan: labelled balls. "
+                         "Every frame is in the detect folders' overlays/.")] if shown else []
+    page = render_html(title, lines, sections, figures, extra, base, lead)
     with store.atomic_file(html_path, "w") as f:
         f.write(page)
     return ReportResult(Path(out_md), html_path, [p for _, p in figures], plot_data,

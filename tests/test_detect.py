@@ -3,6 +3,7 @@ known place, NMS, full-frame AP against hand-computed values, the command's outp
 
 from __future__ import annotations
 
+import json
 import math
 
 import cv2
@@ -22,7 +23,9 @@ from pipeline.detect import (
     frame_ap,
     iter_frames,
     load_scorer,
+    recentred_windows,
     run_detect,
+    score_windows,
     split_frame_ids,
 )
 from pipeline.errors import InputError
@@ -136,6 +139,29 @@ def test_both_generators_put_a_window_around_the_ball_and_count_candidates():
     assert make_generator(DetectConfig()).name == "classical"
 
 
+def test_classical_proposals_rank_a_ball_on_a_line_above_field_speckles():
+    # The real-frame failure: a ball with a white centre (patches off-centre) lying on a line,
+    # and dozens of small dark speckles on the carpet. Ranked by dark pixels at the blob's centre,
+    # the speckles came first and the ball fell out of the candidate budget; the ball evidence
+    # of the classical labeller (refined circle, pentagon pattern) puts it first.
+    rng = np.random.default_rng(3)
+    h, w = 480, 640
+    img = np.zeros((h, w, 3), np.float32) + np.array([40, 140, 50])
+    img[300:312, :] = 230  # a line under the ball
+    cx, cy, r = 320.0, 290.0, 30.0
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    img[(xx - cx) ** 2 + (yy - cy) ** 2 < r * r] = 235
+    for k in range(5):  # pentagons on a ring at 0.6 r
+        a = 2 * np.pi * k / 5
+        img[(xx - cx - 0.6 * r * np.cos(a)) ** 2 + (yy - cy - 0.6 * r * np.sin(a)) ** 2 < (0.22 * r) ** 2] = 20
+    for x, y in rng.uniform([20, 20], [w - 20, h - 20], (60, 2)):
+        if math.hypot(x - cx, y - cy) > 3 * r:
+            img[int(y) - 3:int(y) + 3, int(x) - 3:int(x) + 3] = (90, 30, 30)
+    rgb = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+    blobs = ClassicalProposals(max_candidates=48).blobs(rgb)
+    assert math.hypot(blobs[0, 0] - cx, blobs[0, 1] - cy) < 0.3 * r and abs(blobs[0, 2] - r) < 0.3 * r
+
+
 def test_windows_are_placed_and_cut_as_the_patches_stage_does():
     rgb = make_frame()
     # Inside the frame: centred. At the border: moved inside, the centre kept off the window's edge.
@@ -154,7 +180,7 @@ def test_detections_map_window_coordinates_back_to_the_frame():
     scorer = TorchScorer(BallDetector(ModelConfig()))
     rgb = make_frame()
     windows = np.array([[10.0, 20.0, 40.0], [150.0, 90.0, 80.0], [300.0, 200.0, 30.0]])
-    found = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, batch_size=2))
+    found = score_windows(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, batch_size=2))
     prob, xyr = scorer(crop_windows(rgb, windows, 32))
     order = np.argsort(-prob, kind="stable")
     assert np.allclose(found["score"], prob[order])
@@ -162,6 +188,29 @@ def test_detections_map_window_coordinates_back_to_the_frame():
     assert np.allclose(np.stack([found["cx"], found["cy"]], 1), expect, atol=1e-4)
     assert np.allclose(found["r"], xyr[order, 2] * windows[order, 2], atol=1e-4)
     assert np.allclose(found["window_size"], windows[order, 2])
+
+
+def test_the_refine_pass_rescores_windows_recentred_at_the_trained_scale():
+    torch.manual_seed(3)
+    scorer = TorchScorer(BallDetector(ModelConfig()))
+    rgb = make_frame()
+    windows = np.array([[10.0, 20.0, 40.0], [150.0, 90.0, 80.0], [190.0, 120.0, 48.0]])
+    config = DetectConfig(score_threshold=0.0, nms_iou=1.0)
+    first = score_windows(scorer, rgb, windows, config)
+    recentred = recentred_windows(first, 320, 240, 0.5)
+    # Centred on each circle (inside the frame where it fits), side 2 r / ball_share.
+    assert np.allclose(recentred[:, 2], np.clip(4 * np.maximum(first["r"], 1), 8, 320))
+    corner, side = recentred[:, :2], recentred[:, 2:]
+    inside = (corner > 0).all(1) & (corner + side < [320, 240]).all(1)
+    centres = np.stack([first["cx"], first["cy"]], 1)
+    assert inside.any() and np.allclose(corner[inside] + side[inside] / 2, centres[inside])
+    refined = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, refine_passes=1),
+                           0.5)
+    again = score_windows(scorer, rgb, recentred, config)
+    for k in ("cx", "cy", "r", "score", "window_size"):
+        assert np.allclose(refined[k], again[k]), k
+    none = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, refine_passes=0))
+    assert np.allclose(none["score"], first["score"])
 
 
 @pytest.mark.parametrize("generator", ["classical", "sliding"])
@@ -275,6 +324,61 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     assert list(again.frames["frame_id"]) == ids[:2]
     a = result.detections[result.detections["frame_id"].isin(ids[:2])].reset_index(drop=True)
     pd.testing.assert_frame_equal(a, again.detections.reset_index(drop=True))
+
+
+def test_labels_from_an_annotation_export_match_frames_by_file_name(trained, tmp_path):
+    # A YOLO export of two of three images (the third is unlabelled: unknown, so not scored),
+    # matched to the image folder's frames by file name as import-labels matches them.
+    from pipeline.annotations import Box, ImageAnnotations, write
+    from pipeline.detect import FrameTruth, read_detect_metrics
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"shot_{i}.png"), cv2.cvtColor(make_frame(i + 5), cv2.COLOR_RGB2BGR))
+    cx, cy, r = BALL
+    images = [ImageAnnotations(f"images/shot_{i}.png", [Box("ball", cx - r, cy - r, cx + r, cy + r),
+                                                         Box("goalpost", 5, 5, 20, 100)], 320, 240)
+              for i in range(2)]
+    write("yolo", tmp_path / "export", images, ["ball", "goalpost"])
+    extractor, heads = split_state(trained)
+    save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,
+                    config=trained.config)
+    result = run_detect(tmp_path / "model.pt", [folder], tmp_path / "out", DetectConfig(), labels=tmp_path / "export",
+                        metrics_path=tmp_path / "m.json", progress=False, name="made frames")
+    assert len(result.frames) == 3
+    assert result.metrics["frames"] == 2 and result.metrics["frames_processed"] == 3
+    assert result.metrics["balls"] == 2 and result.metrics["ap50"] > 0.5  # goalposts are ignored (class map)
+    (entry,) = read_detect_metrics([tmp_path / "m.json", tmp_path / "absent.json"])
+    assert entry["name"] == "made frames" and entry["full_frame"]["balls"] == 2
+    # The same through a LABELS table counts every processed frame.
+    truth = FrameTruth(tmp_path / "export")
+    list(truth.follow(iter_frames([folder])))
+    assert len(truth.table()) == 2 and set(truth.table()["cls"]) == {"ball"}
+    with pytest.raises(InputError, match="no such labels file"):
+        FrameTruth(tmp_path / "nope")
+
+
+def test_detect_cli_chosen_model_and_optional_sets(trained, tmp_path, monkeypatch):
+    from pipeline.cli import main
+
+    extractor, heads = split_state(trained)
+    ckpt = tmp_path / "best.pt"
+    save_checkpoint(ckpt, kind="detector", extractor_state=extractor, heads_state=heads, config=trained.config)
+    (tmp_path / "results.json").write_text(json.dumps({"best": {"checkpoint": str(ckpt), "run": "r"}}))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), cv2.cvtColor(make_frame(1), cv2.COLOR_RGB2BGR))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "params.yaml").write_text("{}")
+    assert main(["--quiet", "detect", "--chosen", "results.json", "--input", "images", "--out", "out"]) == 0
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["model"] == str(ckpt)
+    # An optional evaluation set this machine lacks: a 'skipped' entry, not an error ...
+    assert main(["--quiet", "detect", "--chosen", "results.json", "--input", "absent", "--labels", "absent2",
+                 "--out", "skip", "--metrics", "skip.json", "--name", "real", "--skip-missing"]) == 0
+    assert "absent" in json.loads((tmp_path / "skip.json").read_text())["skipped"]
+    # ... and without --skip-missing, an error naming the path.
+    assert main(["--quiet", "detect", "--chosen", "results.json", "--input", "absent", "--out", "x"]) == 1
 
 
 def test_split_frame_ids(tmp_path):

@@ -52,8 +52,12 @@ def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     ckpt = _checkpoint(root / "models" / "random-0-1.pt")
     results = _results(root / "results.json", ckpt)
+    detect = root / "detect.json"
+    detect.write_text(json.dumps({"name": "demo test frames", "generator": "classical", "frames": 10,
+                                  "full_frame": {"ap50": 0.5, "ap75": 0.25, "map_70_95": 0.125, "frames": 10,
+                                                 "balls": 8}}))
     result = export(results, root / "out" / "ball_detector.onnx", root / "out" / "model_card.md",
-                    ExportConfig(torchscript=True))
+                    ExportConfig(torchscript=True), detect_metrics=[detect])
     return result, load_detector(ckpt)
 
 
@@ -134,8 +138,10 @@ def test_torchscript_and_model_card(exported):
     assert torch.allclose(prob, torch.sigmoid(logits), atol=1e-6) and torch.allclose(xyr, ref, atol=1e-6)
     card = result.card.read_text()
     for text in ("`patch`", "`ball_prob`", "`xyr`", "float32", "[N, 3, 32, 32]", "0..255", "onnxruntime",
-                 "python -m pipeline detect", "random-0-1", "validation", "never by test"):
+                 "python -m pipeline detect", "random-0-1", "validation", "never by test",
+                 "| demo test frames | 10 | 10 | 8 | 0.500 | 0.250 | 0.125 | classical |"):
         assert text in card, text
+    assert card.index("Full-frame ball detection") < card.index("Patch level")
 
 
 def test_other_patch_sizes_export(tmp_path):

@@ -168,6 +168,33 @@ def test_report_tables_plots_and_page(tmp_path):
     assert "Refinement audit" in text and "kept" in text and "Not available" not in text
 
 
+def test_full_frame_detection_comes_first_with_overlays(tmp_path):
+    _study(tmp_path)
+    det = tmp_path / "detect"
+    store.write_json(det / "demo.json", {"name": "demo test frames", "generator": "classical", "frames": 12,
+                                         "candidates_per_frame": {"mean": 40.0},
+                                         "full_frame": {"ap50": 0.4321, "ap75": 0.2, "map_70_95": 0.1234,
+                                                        "frames": 12, "balls": 7}})
+    store.write_json(det / "real.json", {"name": "RoboEireann", "skipped": "skipped: ../x not present"})
+    (det / "demo" / "overlays").mkdir(parents=True)
+    cv2.imwrite(str(det / "demo" / "overlays" / "f1.png"), np.zeros((48, 64, 3), np.uint8))
+    side = tmp_path / "side"
+    result = report.write_report(tmp_path / "results.json", tmp_path / "pred.parquet", tmp_path / "splits",
+                                 tmp_path / "curves", side / "a.json", side / "q.json", side / "s.json",
+                                 tmp_path / "results.md", tmp_path / "plots", tmp_path / "reports" / "index.html",
+                                 detect_metrics=[det / "demo.json", det / "real.json"], overlays=[det / "demo"])
+    md = result.markdown.read_text(encoding="utf-8")
+    headline = md.split("## Headline")[1].split("\n- ")[1]
+    assert headline.startswith("Full-frame ball AP@0.5 0.432, mAP@0.70–0.95 0.123 on demo test frames")
+    first_section = md.split("\n## ")[2]
+    assert first_section.startswith("Full-frame ball detection")
+    assert "| demo test frames | 12 | 12 | 7 | 0.432 | 0.200 | 0.123 | classical | 40.0 |" in first_section
+    assert "| RoboEireann | skipped: ../x not present |" in first_section
+    page = result.html.read_text()
+    assert page.index("Full-frame ball detection") < page.index("<h2>Plots</h2>")
+    assert "detect/demo/overlays/f1.png" in page.replace("../", "")
+
+
 def test_no_random_single_seed_single_fraction_missing_files(tmp_path):
     _study(tmp_path, inits=("maml",), seeds=(0,), fractions=(1.0,), curves=False)
     result = _write(tmp_path, with_stage_reports=False)

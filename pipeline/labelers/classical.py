@@ -93,6 +93,79 @@ def _fit_field(s: np.ndarray, r: np.ndarray, g: np.ndarray, cfg: ClassicalConfig
     return _Field(r0, g0, tol, bright, True)
 
 
+@dataclass
+class Segmentation:
+    """A frame's field segmentation at the work resolution (about ``work_width`` px wide):
+    brightness ``s`` and chroma ``r``, ``g``, the field model, the field region (hull of the
+    large field components), the non-field pixels inside it and the dark ones among them;
+    ``sx``, ``sy`` map work pixels to frame pixels."""
+
+    s: np.ndarray
+    r: np.ndarray
+    g: np.ndarray
+    field: _Field
+    region: np.ndarray
+    nonfield: np.ndarray
+    dark: np.ndarray
+    sx: float
+    sy: float
+
+
+def segment(rgb: np.ndarray, cfg: ClassicalConfig) -> Segmentation | None:
+    """Steps 1-3 of the module docstring; None when the frame shows no field."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 8 or rgb.shape[1] < 8:
+        return None
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    H, W = rgb.shape[:2]
+    scale = max(1.0, W / cfg.work_width)
+    w, h = max(8, int(round(W / scale))), max(8, int(round(H / scale)))
+    small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    s, r, g = _chroma(small)
+    field = _fit_field(s, r, g, cfg)
+    if not field.ok:
+        return None
+    fmask = field.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
+    fclean = cv2.morphologyEx(fmask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(fclean, connectivity=4)
+    big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= 0.02 * w * h]
+    if not big:
+        return None
+    pts = np.column_stack(np.nonzero(np.isin(lab, big)))[:, ::-1].astype(np.int32)
+    region = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(region, cv2.convexHull(pts), 1)
+    region = cv2.dilate(region, np.ones((3, 3), np.uint8))
+    nonfield = ((1 - fmask) & region).astype(np.uint8)
+    dark = ((s < cfg.ball_dark_ratio * field.bright) & (nonfield > 0)).astype(np.uint8)
+    return Segmentation(s, r, g, field, region, nonfield, dark, W / w, H / h)
+
+
+def ball_candidates(seg: Segmentation, cfg: ClassicalConfig, limit: int) -> list[tuple[float, float, float]]:
+    """Circle candidates (cx, cy, r in frame pixels), largest first: local maxima of the
+    non-field distance transform (inscribed circles, so a ball on a thinner line still peaks at
+    its centre) with dark pixels within their radius (the ball's patches); a candidate whose
+    centre lies inside a larger one's 0.7 r is dropped."""
+    sx, sy = seg.sx, seg.sy
+    sc = (sx + sy) / 2
+    dt = cv2.distanceTransform(seg.nonfield, cv2.DIST_L2, 3)
+    peak = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt >= max(0.8, 0.6 * cfg.min_ball_radius / sc))
+    ys, xs = np.nonzero(peak)
+    vals = dt[ys, xs]
+    cands: list[tuple[float, float, float]] = []
+    for k in np.argsort(-vals, kind="stable"):
+        cx, cy, rr = (xs[k] + 0.5) * sx, (ys[k] + 0.5) * sy, float(vals[k]) * sc
+        if rr > cfg.max_ball_radius * 1.3:
+            continue
+        rs = int(math.ceil(vals[k])) + 1
+        if not seg.dark[max(0, ys[k] - rs) : ys[k] + rs + 1, max(0, xs[k] - rs) : xs[k] + rs + 1].any():
+            continue
+        if any((cx - a) ** 2 + (cy - b) ** 2 < (0.7 * max(rr, c)) ** 2 for a, b, c in cands):
+            continue
+        cands.append((cx, cy, rr))
+        if len(cands) >= limit:
+            break
+    return cands
+
+
 def _iou(a: Detection, b: Detection) -> float:
     ix = max(0.0, min(a.x2, b.x2) - max(a.x1, b.x1))
     iy = max(0.0, min(a.y2, b.y2) - max(a.y1, b.y1))
@@ -127,68 +200,21 @@ class ClassicalLabeller:
 
     # ------------------------------------------------------------------ per frame
     def detect(self, rgb: np.ndarray) -> list[Detection]:
-        cfg = self.config
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 8 or rgb.shape[1] < 8:
+        seg = segment(rgb, self.config)
+        if seg is None:
             return []
-        rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-        H, W = rgb.shape[:2]
-        scale = max(1.0, W / cfg.work_width)
-        w, h = max(8, int(round(W / scale))), max(8, int(round(H / scale)))
-        small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        sx, sy = W / w, H / h
-        s, r, g = _chroma(small)
-        field = _fit_field(s, r, g, cfg)
-        if not field.ok:
-            return []
-        fmask = field.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
-        fclean = cv2.morphologyEx(fmask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(fclean, connectivity=4)
-        big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= 0.02 * w * h]
-        if not big:
-            return []
-        pts = np.column_stack(np.nonzero(np.isin(lab, big)))[:, ::-1].astype(np.int32)
-        hull = cv2.convexHull(pts)
-        region = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(region, hull, 1)
-        region = cv2.dilate(region, np.ones((3, 3), np.uint8))
-        nonfield = ((1 - fmask) & region).astype(np.uint8)
-        # small holes of field noise inside objects: close a little
-        dark = ((s < cfg.ball_dark_ratio * field.bright) & (nonfield > 0)).astype(np.uint8)
-
-        dets = self._balls(rgb, nonfield, dark, field, (sx, sy))
-        dets += self._robots(s, r, g, nonfield, field, region, (sx, sy), (W, H))
+        dets = self._balls(np.ascontiguousarray(rgb, dtype=np.uint8), seg)
+        dets += self._robots(seg.s, seg.r, seg.g, seg.nonfield, seg.field, seg.region, (seg.sx, seg.sy),
+                             (rgb.shape[1], rgb.shape[0]))
         return dets
 
     # ------------------------------------------------------------------ balls
-    def _balls(self, rgb, nonfield, dark, field: _Field, sxy) -> list[Detection]:
+    def _balls(self, rgb, seg: Segmentation) -> list[Detection]:
         cfg = self.config
-        sx, sy = sxy
-        sc = (sx + sy) / 2
-        H, W = rgb.shape[:2]
-        dt = cv2.distanceTransform(nonfield, cv2.DIST_L2, 3)
-        peak = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt >= max(0.8, 0.6 * cfg.min_ball_radius / sc))
-        ys, xs = np.nonzero(peak)
-        if len(xs) == 0:
-            return []
-        vals = dt[ys, xs]
-        order = np.argsort(-vals, kind="stable")
-        cands: list[tuple[float, float, float]] = []
-        for k in order:
-            cx, cy, rr = (xs[k] + 0.5) * sx, (ys[k] + 0.5) * sy, float(vals[k]) * sc
-            if rr > cfg.max_ball_radius * 1.3:
-                continue
-            rs = int(math.ceil(vals[k])) + 1
-            if not dark[max(0, ys[k] - rs) : ys[k] + rs + 1, max(0, xs[k] - rs) : xs[k] + rs + 1].any():
-                continue
-            if any((cx - a) ** 2 + (cy - b) ** 2 < (0.7 * max(rr, c)) ** 2 for a, b, c in cands):
-                continue
-            cands.append((cx, cy, rr))
-            if len(cands) >= cfg.max_candidates:
-                break
         out = []
-        for cx, cy, rr in cands:
-            d = self._score_ball(rgb, cx, cy, max(rr, cfg.min_ball_radius), field)
-            if d is not None and d.score >= cfg.score_threshold:
+        for cx, cy, rr in ball_candidates(seg, cfg, cfg.max_candidates):
+            d = self.ball_evidence(rgb, cx, cy, max(rr, cfg.min_ball_radius), seg.field)
+            if d is not None and d.score > 0 and d.score >= cfg.score_threshold:
                 out.append(d)
         kept: list[Detection] = []
         for d in _nms(out, cfg.nms_iou, len(out)):
@@ -196,7 +222,10 @@ class ClassicalLabeller:
                 kept.append(d)
         return kept[: cfg.max_balls]
 
-    def _score_ball(self, rgb, cx, cy, rr, field: _Field) -> Detection | None:
+    def ball_evidence(self, rgb, cx, cy, rr, field: _Field) -> Detection | None:
+        """The candidate's circle refined at full resolution and scored (0..1); score 0 when a
+        hard rule rejects it (too small, not bright, dark patches only on the rim). None when
+        there is nothing to refine (no object pixels near the centre, radius out of range)."""
         cfg = self.config
         H, W = rgb.shape[:2]
         pad = 2.0 * rr + 3
@@ -259,15 +288,14 @@ class ClassicalLabeller:
             * _ramp(bright, 0.9, 1.5)
             * _ramp(white_dist, 0.5 * field.tol, 1.5 * field.tol)
         )
-        if r_ref < cfg.min_scored_radius or bright < cfg.min_ball_brightness:
-            return None
+        # monotone remap (sqrt, then ^0.737) so the best operating point sits at the 0.6 threshold
+        score = float(np.clip(score, 0.0, 1.0)) ** 0.3685
         # pentagon pattern: dark patches must also lie inside the disc, not only on its rim
         # (robot joints, shadows and line crossings are dark at one side of a white blob)
         inner = d2 <= (0.6 * r_ref) ** 2
-        if float((s[inner] < 0.5 * p90).mean()) < cfg.min_inner_dark:
-            return None
-        # monotone remap (sqrt, then ^0.737) so the best operating point sits at the 0.6 threshold
-        score = float(np.clip(score, 0.0, 1.0)) ** 0.3685
+        if (r_ref < cfg.min_scored_radius or bright < cfg.min_ball_brightness
+                or float((s[inner] < 0.5 * p90).mean()) < cfg.min_inner_dark):
+            score = 0.0
         gcx, gcy = x0 + ccx, y0 + ccy
         bx1, by1 = max(0.0, gcx - r_ref), max(0.0, gcy - r_ref)
         bx2, by2 = min(float(W), gcx + r_ref), min(float(H), gcy + r_ref)
