@@ -1,9 +1,32 @@
 # The study, stage by stage. `dvc repro` rebuilds what changed; `dvc dag` draws it.
 stages:
+  check-params:
+    desc: Every setting of params.yaml checked (types, ranges, names, unknown sections) before any stage works
+    cmd: python -m pipeline check-params --out reports/params/check.json
+    deps:
+      - pipeline/params.py
+    params:
+      - simulate
+      - extract
+      - prelabel
+      - patches
+      - refine
+      - split
+      - pretext
+      - train
+      - maml
+      - finetune
+      - detect
+      - export
+    outs:
+      - reports/params/check.json:
+          cache: false
+
   simulate:
     desc: Render the demo NAO logs (B-Human .log + MCAP) of a simulated SPL field, with ground truth
     cmd: python -m pipeline simulate --out data/sim/logs --truth data/sim/truth.parquet
     deps:
+      - reports/params/check.json
       - pipeline/simulate
       - pipeline/logs/bhuman.py
       - pipeline/logs/mcap.py
@@ -18,6 +41,7 @@ stages:
     desc: Every 20th upper camera frame (and the lower frame after it) -> frames store
     cmd: python -m pipeline extract --input ${extract.input} --out data/frames
     deps:
+      - reports/params/check.json
       - ${extract.input}
       - pipeline/extract.py
       - pipeline/logs
@@ -33,6 +57,7 @@ stages:
     desc: Pseudo-label every frame (ball, robot); ball precision / recall against the simulator's truth
     cmd: python -m pipeline prelabel --frames data/frames --out data/labels/pseudo.parquet --truth data/sim/truth.parquet --report reports/prelabel
     deps:
+      - reports/params/check.json
       - data/frames
       - data/sim/truth.parquet
       - pipeline/prelabel.py
@@ -56,6 +81,7 @@ stages:
     desc: Ball / no-ball 32x32 patches from the pseudo-labels (positives, random and hard negatives)
     cmd: python -m pipeline patches --frames data/frames --labels data/labels/pseudo.parquet --out data/patches/pseudo
     deps:
+      - reports/params/check.json
       - data/frames
       - data/labels/pseudo.parquet
       - pipeline/patches.py
@@ -70,6 +96,7 @@ stages:
     desc: The demo's "manual refinement" - the simulator's truth exported as CVAT, as an annotator returns it
     cmd: python -m pipeline export-labels --frames data/frames --labels data/sim/truth.parquet --from-truth --format cvat --no-images --out data/sim/refined
     deps:
+      - reports/params/check.json
       - data/frames
       - data/sim/truth.parquet
       - pipeline/refine.py
@@ -81,6 +108,7 @@ stages:
     desc: Import the refined labels (CVAT / COCO / YOLO / Label Studio, from refine.refined) and audit the changes
     cmd: python -m pipeline import-labels --frames data/frames --pseudo data/labels/pseudo.parquet --out data/labels/refined --report reports/refine
     deps:
+      - reports/params/check.json
       - data/frames
       - data/labels/pseudo.parquet
       - ${refine.refined}
@@ -105,6 +133,7 @@ stages:
     desc: Patches from the final labels, split into train / val / test by whole logs, per condition
     cmd: python -m pipeline split --frames data/frames --labels data/labels/refined --out data/splits --report reports/split
     deps:
+      - reports/params/check.json
       - data/frames
       - data/labels/refined
       - pipeline/split.py
@@ -129,6 +158,7 @@ stages:
         --metrics metrics/pretext/${item}.csv --figure reports/pretext/${item}.png
         --live metrics/pretext/${item} --resume
       deps:
+        - reports/params/check.json
         - data/splits
         - pipeline/pretrain.py
         - pipeline/training.py
@@ -160,6 +190,7 @@ stages:
       python -m pipeline maml --splits data/splits --out models/pretext/maml.pt --metrics reports/maml/curves.csv
       --figure reports/maml/curves.png --report reports/maml/summary.json --resume
     deps:
+      - reports/params/check.json
       - data/splits
       - pipeline/maml.py
       - pipeline/models
@@ -189,6 +220,7 @@ stages:
       --pretext models/pretext --out models/finetuned/${item.init}-${item.seed}
       --curves metrics/finetuned/${item.init}-${item.seed} --resume
     deps:
+      - reports/params/check.json
       - data/splits
       - models/pretext
       - pipeline/finetune.py
@@ -214,6 +246,7 @@ stages:
       python -m pipeline evaluate --splits data/splits --models models/finetuned
       --results metrics/results.json --predictions metrics/predictions.parquet
     deps:
+      - reports/params/check.json
       - data/splits
       - models/finetuned
       - pipeline/evaluate.py
@@ -238,6 +271,7 @@ stages:
       --markdown metrics/results.md --plots metrics/plots --html reports/index.html
       --detect reports/detect/metrics.json reports/detect/real.json --overlays reports/detect/demo reports/detect/real
     deps:
+      - reports/params/check.json
       - metrics/results.json
       - reports/detect/metrics.json
       - reports/detect/real.json
@@ -267,6 +301,7 @@ stages:
       --manifest data/splits/manifest.csv --split test --labels data/labels/refined/labels.parquet
       --out reports/detect/demo --draw --metrics reports/detect/metrics.json --name "demo test frames"
     deps:
+      - reports/params/check.json
       - metrics/results.json
       - models/finetuned
       - data/frames
@@ -293,6 +328,7 @@ stages:
       --labels ${detect.real_labels} --out reports/detect/real --draw --metrics reports/detect/real.json
       --name "${detect.real_name}" --skip-missing
     deps:
+      - reports/params/check.json
       - metrics/results.json
       - models/finetuned
       - pipeline/detect.py
@@ -318,6 +354,7 @@ stages:
       python -m pipeline export --results metrics/results.json --out models/ball_detector.onnx
       --card models/model_card.md --detect reports/detect/metrics.json reports/detect/real.json
     deps:
+      - reports/params/check.json
       - metrics/results.json
       - models/finetuned
       - reports/detect/metrics.json

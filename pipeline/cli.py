@@ -238,11 +238,29 @@ def _export(args: argparse.Namespace) -> None:
     print(result.summary())
 
 
+def _check_params(args: argparse.Namespace) -> None:
+    from pipeline import store
+    from pipeline.params import SECTIONS, check_file
+
+    problems = check_file(args.params)
+    if problems:
+        raise PipelineError(f"{args.params}: {len(problems)} invalid setting(s):\n  " + "\n  ".join(problems))
+    if args.out:
+        store.write_json(Path(args.out), {"params": str(args.params), "sections": list(SECTIONS), "ok": True})
+    print(f"check-params: {args.params} is valid ({len(SECTIONS)} sections)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("check-params", help="check every setting of the params file (types, ranges, names)",
+                       description="Check every section of the params file as its stage would, plus unknown "
+                                   "sections and cross-section names; list every problem in one message.")
+    p.add_argument("--out", help="write a small JSON record here when all is well (the stage's output)")
+    p.set_defaults(run=_check_params)
 
     p = sub.add_parser("simulate", help="render the demo logs (B-Human .log and .mcap) and their ground truth",
                        description="Render synthetic NAO head-camera sequences of an SPL field into real log "

@@ -62,6 +62,15 @@ def build(cls, values: dict, section: str):
 
     A dataclass may define ``validate(self) -> list[str]`` for range checks.
     """
+    obj, problems = build_checked(cls, values, section)
+    if problems:
+        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+    return obj
+
+
+def build_checked(cls, values: dict, section: str):
+    """``(instance, problems)``: :func:`build` without raising; wrong values fall back to the
+    defaults in the instance, so a caller can check what depends on it and report everything."""
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
     known = ", ".join(sorted(fields))
@@ -76,9 +85,7 @@ def build(cls, values: dict, section: str):
     # message lists every problem.
     obj = cls(**typed)
     problems += [f"{section}.{p}" for p in getattr(obj, "validate", lambda: [])()]
-    if problems:
-        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
-    return obj
+    return obj, problems
 
 
 def _describe(hint) -> str:
@@ -90,3 +97,72 @@ def stage_config(cls, params_path: str | Path, section: str, overrides: dict | N
     values = dict(load_section(params_path, section))
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     return build(cls, values, section)
+
+
+# Every section of params.yaml and what checks it ("module:function(params_path) -> problems"),
+# imported only when the whole file is checked: the stage modules import this one.
+SECTIONS = {
+    "simulate": "pipeline.simulate:SimulateConfig",
+    "extract": "pipeline.extract:ExtractConfig",
+    "prelabel": "pipeline.prelabel:PrelabelConfig",
+    "patches": "pipeline.patches:PatchesConfig",
+    "refine": "pipeline.refine:RefineConfig",
+    "split": "pipeline.split:SplitConfig",
+    "pretext": None,  # with train: checked per task through pipeline.pretrain.load_config
+    "train": None,
+    "maml": None,  # pipeline.maml.load_config
+    "finetune": None,  # pipeline.finetune.load_config, and its inits against the pretext tasks
+    "detect": "pipeline.proposals:DetectConfig",
+    "export": "pipeline.export:ExportConfig",
+}
+
+
+def _problems(check) -> list[str]:
+    try:
+        check()
+    except ParamsError as exc:
+        text = str(exc)
+        head = "invalid settings:\n"
+        return [line.strip() for line in text[len(head):].splitlines()] if text.startswith(head) else [text]
+    return []
+
+
+def check_file(params_path: str | Path) -> list[str]:
+    """Every problem of the whole params file, each section checked as its stage checks it, plus
+    unknown sections and cross-section names (finetune.inits against pretext.tasks); empty when
+    all is well. Stage ``check-params`` runs it first, so a mistake anywhere stops ``dvc repro``
+    before any work."""
+    import importlib
+
+    from pipeline import finetune, maml, pretrain
+
+    params_path = Path(params_path)
+    problems = _problems(lambda: load_section(params_path, "simulate"))  # the file: missing, not YAML, ...
+    if problems:
+        return problems
+    data = yaml.safe_load(params_path.read_text())
+    problems += [f"{k}: unknown section (known: {', '.join(SECTIONS)})" for k in (data or {}) if k not in SECTIONS]
+    for section, target in SECTIONS.items():
+        if target is None:
+            continue
+        module, name = target.split(":")
+        cls = getattr(importlib.import_module(module), name)
+        problems += _problems(lambda: build(cls, load_section(params_path, section), section))
+    pretext_problems = _problems(lambda: build(pretrain.PretextParams, load_section(params_path, "pretext"),
+                                               "pretext"))
+    tasks: list[str] = []
+    if pretext_problems:
+        problems += pretext_problems
+    else:
+        tasks = list(build(pretrain.PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
+        for task in tasks:
+            problems += [p for p in _problems(lambda: pretrain.load_config(params_path, task)) if p not in problems]
+    problems += _problems(lambda: maml.load_config(params_path))
+    problems += [p for p in _problems(lambda: finetune.load_config(params_path)) if p not in problems]
+    config, _ = build_checked(finetune.FinetuneConfig, load_section(params_path, "finetune"), "finetune")
+    known = {finetune.RANDOM, "maml", *tasks}
+    unknown = [i for i in config.inits if i not in known]
+    if unknown and not pretext_problems:
+        problems.append(f"finetune.inits: {unknown} are not initialisations this pipeline makes "
+                        f"(random, maml, or a name in pretext.tasks: {sorted(known)})")
+    return problems

@@ -25,7 +25,7 @@ import torch
 from pipeline import patches as patches_mod
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models import FeatureExtractor, ModelConfig, save_checkpoint, split_state
-from pipeline.params import build, load_section
+from pipeline.params import build, build_checked, load_section
 from pipeline.pretext import TASKS
 from pipeline.training import FitResult, PatchData, TrainConfig, fit, seed_everything, select_device
 
@@ -70,10 +70,10 @@ class PretrainConfig:
     def validate(self) -> list[str]:
         problems = [] if self.task in TASKS else [f"task: unknown task {self.task!r} (known: {sorted(TASKS)})"]
         problems += [f"train.{p}" for p in self.train.validate()]
-        if not problems:
+        if self.task in TASKS:
             try:
                 TASKS[self.task](**self.task_params)
-            except TypeError as e:
+            except (TypeError, ValueError) as e:
                 problems.append(f"{self.task}: bad task settings {self.task_params} ({e})")
         return problems
 
@@ -98,11 +98,11 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
         raise ParamsError(f"pretext.{task}.train: must be a mapping of train settings, got {overrides!r}")
     values = {**load_section(params_path, "train"), **overrides,
               **{k: v for k, v in (train_overrides or {}).items() if v is not None}}
-    train = build(TrainConfig, values, "train")
+    train, problems = build_checked(TrainConfig, values, "train")
     config = PretrainConfig(task=task, task_params=task_section, train=train, model=pretext.model_config())
-    problems = config.validate()
+    problems += [f"pretext.{p}" for p in config.validate()]
     if problems:
-        raise ParamsError("invalid settings:\n  " + "\n  ".join(f"pretext.{p}" for p in problems))
+        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
     return config
 
 

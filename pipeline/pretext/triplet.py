@@ -140,6 +140,12 @@ class TripletTask(Task):
     name = "triplet"
 
     def __init__(self, embedding_dim: int = 64, margin: float = 0.2, ball_anchors_only: bool = True):
+        if not isinstance(embedding_dim, int) or isinstance(embedding_dim, bool) or embedding_dim < 1:
+            raise ValueError(f"embedding_dim: must be a positive whole number, got {embedding_dim!r}")
+        if not isinstance(margin, (int, float)) or isinstance(margin, bool) or not 0 < margin < 10:
+            raise ValueError(f"margin: must be a number in (0, 10), got {margin!r}")
+        if not isinstance(ball_anchors_only, bool):
+            raise ValueError(f"ball_anchors_only: must be true or false, got {ball_anchors_only!r}")
         self.embedding_dim = embedding_dim
         self.margin = margin
         self.ball_anchors_only = ball_anchors_only
