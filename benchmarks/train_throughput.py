@@ -7,11 +7,40 @@ contiguous, BatchNorm, default threads, input normalised by a separate op).
     python benchmarks/train_throughput.py --sizes 256 --steps 5 --models detector
     python benchmarks/train_throughput.py --device cuda --sizes 512 1024 4096
     python benchmarks/train_throughput.py --maml              # only the MAML section (~1 min on CPU)
+    python benchmarks/train_throughput.py --device cpu --no-maml --threads 1 --clock cpu --repeats 5
+                                                              # steadiest on a shared machine
 
 Both sides run the identical data path (index into the same uint8 tensor, the task's targets and
-loss), so the ratio measures the model's layers and layout. Every number is the median of
-``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps, alternating ours /
-reference so that a noisy machine slows both alike.
+loss), so the ratio measures the model's layers, layout and optimizer. Ours is what
+``pipeline.training.fit`` runs: the task's model (``pipeline.models.detector``: channels_last,
+in-place residual adds, ReLU after the pools) and ``pipeline.training.make_optimizer`` (fused AdamW); the
+reference steps torch's default AdamW (on the CPU a loop of per-tensor ops). Every number is
+the median of ``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps,
+alternating ours / reference so that a noisy machine slows both alike. ``--threads`` sets
+torch's threads for both sides; ``--clock cpu`` times the process's CPU time instead of the
+elapsed time.
+
+Measured on a 2-core CPU shared with other jobs (torch 2.13.0+cpu, load average 4-7). At the
+default 2 threads the timings swung by 2x and more from run to run (an OpenMP thread that waits
+for a core the other jobs hold stalls its partner), so single cells of the default run say
+little; one thread with the CPU-time clock was steady to about 10%. Ratios ours / reference
+from ``--device cpu --no-maml --threads 1 --clock cpu --repeats 5``, before (channels_last,
+torch's default AdamW) and after (in-place residual add, ReLU after the pools, fused AdamW):
+
+    batch            64     128     256     512
+    detector      1.68x   1.74x   1.93x   2.04x   ->  2.08x   1.92x   1.98x   2.19x
+    colorization  1.62x   1.68x   1.81x   1.91x   ->  1.66x   1.79x   1.80x   2.04x
+    edge          1.73x   1.73x   1.81x   1.99x   ->  1.74x   1.88x   1.84x   2.23x
+    triplet       1.80x   1.75x   1.90x   2.18x   ->  1.73x   1.88x   1.88x   2.25x
+    geometric mean 1.82x (min 1.62x)              ->  1.92x (min 1.66x)
+
+The default run (``--device cpu --no-maml``: 2 threads, wall clock) gave a geometric mean of
+1.76x (cells 1.22-2.70x) before and 1.90x (cells 1.34-2.42x) after, at a load average of 0-2;
+its single cells moved by up to 0.4x between two runs of the same code.
+
+Short of the 2x aimed at for small batches: what is left is torch's own CPU kernels (1x1 convs
+as GEMMs near the core's peak, GroupNorm, depthwise convs, max pool, ReLU backward), which no
+rearrangement of the same maths in PyTorch ops made cheaper (see pipeline.models.detector).
 
 The MAML section (part of the default run; ``--maml`` runs it alone) times meta-iterations of
 ``pipeline.maml.meta_train`` itself with the stage's default sizes (4 tasks per meta-batch,
@@ -41,7 +70,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig  # noqa: E402
 from pipeline.pretext import TASKS  # noqa: E402
 from pipeline.pretext.common import grayscale  # noqa: E402
-from pipeline.training import PatchData  # noqa: E402
+from pipeline.training import PatchData, TrainConfig, make_optimizer  # noqa: E402
 
 MODELS = ("detector", "colorization", "edge", "triplet")
 
@@ -158,8 +187,12 @@ def synthetic_data(n: int, size: int, device: torch.device) -> PatchData:
     return PatchData(images, labels, xyr, ids, np.full(n, "x"), np.full(n, "train")).to(device)
 
 
-def make_step(task, model, data: PatchData, batch: int, device: torch.device, amp: bool, contiguous_input: bool):
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+def make_step(task, model, data: PatchData, batch: int, device: torch.device, amp: bool, contiguous_input: bool,
+              plain_optimizer: bool = False):
+    if plain_optimizer:  # the reference: torch's default AdamW (a loop of per-tensor ops on the CPU)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    else:  # ours: the optimizer pipeline.training.fit builds
+        optimizer = make_optimizer(model, TrainConfig(lr=1e-4, weight_decay=1e-2))
     scaler = torch.amp.GradScaler(device.type, enabled=amp)
     rng = np.random.default_rng(0)
     n = len(data)
@@ -179,15 +212,19 @@ def make_step(task, model, data: PatchData, batch: int, device: torch.device, am
     return step
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = CLOCKS["wall"]
+
+
 def timed(step, steps: int, device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize()
-    t = time.perf_counter()
+    t = clock()
     for _ in range(steps):
         step()
     if device.type == "cuda":
         torch.cuda.synchronize()
-    return time.perf_counter() - t
+    return clock() - t
 
 
 def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: int, reference: bool) -> None:
@@ -196,7 +233,8 @@ def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: i
     data = synthetic_data(4096, config.patch_size, device)
     print(f"\n== {device.type}" + (f" ({torch.cuda.get_device_name()})" if device.type == "cuda" else "")
           + f": torch {torch.__version__}, threads {torch.get_num_threads()}, os.cpu_count() {os.cpu_count()}"
-          + (", amp float16" if amp else ", float32"))
+          + (", amp float16" if amp else ", float32")
+          + (", CPU-time clock" if clock is CLOCKS["cpu"] else ""))
     head = f"{'model':<13}{'batch':>6}{'ours p/s':>12}" + (f"{'ref p/s':>12}{'ratio':>8}" if reference else "")
     print(head)
     ratios = []
@@ -206,7 +244,7 @@ def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: i
             task, ours, ref = build(name, config)
             contestants = {"ours": make_step(task, ours.to(device), data, batch, device, amp, False)}
             if reference:
-                contestants["ref"] = make_step(task, ref.to(device), data, batch, device, False, True)
+                contestants["ref"] = make_step(task, ref.to(device), data, batch, device, False, True, True)
             for step in contestants.values():
                 timed(step, warmup, device)
             times = {k: [] for k in contestants}
@@ -335,6 +373,14 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed runs; the median counts (default %(default)s)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                    help="auto: the CPU, then CUDA when present")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads for both sides (default: torch's default); 1 gives steadier numbers "
+                        "on a machine that other jobs share")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                   help="wall: elapsed time (default); cpu: this process's CPU time, which time spent waiting "
+                        "for a core other jobs hold does not inflate - with --threads 1 the steadiest measure "
+                        "on a shared machine (with more threads it counts OpenMP's spinning too)")
+    p.add_argument("--no-maml", action="store_true", help="skip the MAML section")
     p.add_argument("--no-reference", action="store_true")
     p.add_argument("--maml", action="store_true", help="only the MAML section (the default run includes it)")
     p.add_argument("--maml-steps", nargs="+", type=int, default=[1, 3], help="inner steps K (default %(default)s)")
@@ -345,10 +391,15 @@ def main(argv=None) -> None:
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     if args.device != "auto":
         devices = [torch.device(args.device)]
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    global clock
+    clock = CLOCKS[args.clock]
     if not args.maml:
         for device in devices:
             run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference)
-    run_maml(devices, args.maml_steps, args.maml_iterations, args.maml_threads)
+    if not args.no_maml:
+        run_maml(devices, args.maml_steps, args.maml_iterations, args.maml_threads)
 
 
 if __name__ == "__main__":

@@ -212,6 +212,21 @@ class PatchData:
         return self.images[index], {"label": self.labels[index], "xyr": self.xyr[index]}
 
 
+def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
+    """The loop's AdamW, on the device the model's parameters are on: the fused kernel (one
+    pass over every parameter tensor per step, instead of a dozen small ops per tensor) where
+    this torch has it for that device, else the multi-tensor (foreach) one. Same update rule;
+    both are deterministic, so resuming stays bit-identical."""
+    params = list(model.parameters())
+    device = params[0].device.type if params else "cpu"
+    fused = device == "cuda" or (device == "cpu" and _TORCH_VERSION >= (2, 4))
+    kind = {"fused": True} if fused else {"foreach": True}
+    return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, **kind)
+
+
+_TORCH_VERSION = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2])
+
+
 # --------------------------------------------------------------------------------------------
 # Results and the training state
 
@@ -416,7 +431,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
     fingerprint = _fingerprint(task, config)
 
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = make_optimizer(model, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config))
     scaler = torch.amp.GradScaler(device.type, enabled=amp)
 

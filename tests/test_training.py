@@ -13,7 +13,16 @@ from pipeline.errors import PipelineError
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig
 from pipeline.patches import patch_pixels
 from pipeline.pretext import TASKS
-from pipeline.training import PatchData, TrainConfig, evaluate, fit, lr_factor, seed_everything, select_device
+from pipeline.training import (
+    PatchData,
+    TrainConfig,
+    evaluate,
+    fit,
+    lr_factor,
+    make_optimizer,
+    seed_everything,
+    select_device,
+)
 
 SMALL = ModelConfig(channels=(4, 8, 8), backbone_layers=3, classifier_hidden=(16,), regressor_hidden=(16,))
 
@@ -201,3 +210,26 @@ def test_schedule_warms_up_then_decays():
     assert factors[0] == pytest.approx(0.1) and factors[9] == pytest.approx(1.0)
     assert all(a >= b for a, b in zip(factors[9:], factors[10:])) and factors[-1] < 0.01
     assert lr_factor(25, 10, TrainConfig(epochs=4, warmup_epochs=0, schedule="constant")) == 1.0
+
+
+def test_optimizer_is_fused_adamw_on_the_cpu():
+    model = DetectionTask().build(FeatureExtractor(SMALL))
+    optimizer = make_optimizer(model, TrainConfig(lr=1e-3, weight_decay=1e-2))
+    assert isinstance(optimizer, torch.optim.AdamW)
+    group = optimizer.param_groups[0]
+    assert (group["lr"], group["weight_decay"]) == (1e-3, 1e-2)
+    version = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2])
+    assert group["fused"] if version >= (2, 4) else group["foreach"]
+    # The same update as torch's plain (per-tensor loop) AdamW, to float rounding.
+    plain_model = DetectionTask().build(FeatureExtractor(SMALL))
+    plain_model.load_state_dict(model.state_dict())
+    plain = torch.optim.AdamW(plain_model.parameters(), lr=1e-3, weight_decay=1e-2, foreach=False)
+    images = torch.rand(4, 3, 32, 32) * 255
+    for m, opt in ((model, optimizer), (plain_model, plain)):
+        for _ in range(3):
+            logits, xyr = m(images)
+            opt.zero_grad(set_to_none=True)
+            (logits.square().mean() + xyr.mean()).backward()
+            opt.step()
+    for (name, a), b in zip(model.state_dict().items(), plain_model.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)

@@ -19,11 +19,35 @@ running statistics, so train and eval behave alike, results do not depend on the
 needs no buffer juggling. BatchNorm is available as ``norm="batch"``.
 
 The model takes raw RGB values (0..255, uint8 or float, [N, 3, S, S]) and normalises them
-itself with fixed mean / std, so a deployed model needs no separate preprocessing. Activations
-run in channels_last memory format: on CPU the depthwise convs and pools are much faster so,
-and a training step (batch 256) took about half the time of the same layers as an NCHW
-nn.Sequential with BatchNorm. Fusing depthwise and pointwise into one dense 3x3 conv (the
-same maths) was not faster, so the layers stay separate.
+itself with fixed mean / std, so a deployed model needs no separate preprocessing.
+
+Speed (``benchmarks/train_throughput.py``; same function and parameters as the plain layers,
+only the order of floating-point operations differs):
+
+* Activations run in channels_last memory format (no NCHW <-> NHWC copies between layers): on
+  the CPU the depthwise convs and pools are much faster so.
+* The residual add is in place on the norm's output (whose backward needs its input only) and
+  ReLU is in place.
+* The last layer of each stage leaves its ReLU to the stage, which applies it after the max
+  pool: ``relu(maxpool(x)) == maxpool(relu(x))`` and the gradients agree too (the argmax of a
+  window with a positive maximum is the same; a window without one gets no gradient either
+  way), on a quarter of the elements.
+* ``pipeline.training.make_optimizer`` uses the fused AdamW (one kernel for all tensors).
+
+Measured on a shared 2-core CPU (torch 2.13, one thread, CPU-time clock, batches 64-512, the
+detector and the three pretext models; the table is in the benchmark's docstring): a training
+step runs at 1.66-2.25x (geometric mean 1.92x) the throughput of the same layers as an NCHW
+nn.Sequential with BatchNorm and torch's default AdamW, against 1.62-2.18x (1.82x) with
+channels_last alone: the items after the first gave about 5% per step. Not the 2x aimed at for
+small batches and the decoder models.
+
+Tried and not kept: fusing depthwise and pointwise into one dense 3x3 conv (slower for every
+layer but the 3-channel first one); a depthwise conv with a hand-written backward (input
+gradient as the flipped-kernel conv: ~1%); GroupNorm statistics from per-sample Gram matrices
+fused into the pointwise matmul (slower at 32 channels); a max pool from four strided views
+(backward 2x slower); sub-pixel convs for the decoders' transposed convs, NCHW decoders, a
+padded 8->3 output conv (all slower); the 1x1 conv as ``F.linear`` over the NHWC rows (equal
+at one thread, 2-3% slower at two); glibc malloc thresholds (helped both sides alike).
 """
 
 from __future__ import annotations
@@ -97,19 +121,26 @@ def _norm(config: ModelConfig, channels: int) -> nn.Module:
 
 
 class SeparableConv(nn.Module):
-    """3x3 depthwise (stride 1, pad 1) + 1x1 pointwise, normalisation, ReLU; optional residual."""
+    """3x3 depthwise (stride 1, pad 1) + 1x1 pointwise, normalisation, ReLU; optional residual.
 
-    def __init__(self, config: ModelConfig, cin: int, cout: int, residual: bool = False):
+    ``act=False`` leaves the ReLU out: the last layer of a stage, whose ReLU the stage applies
+    after its max pool instead (ReLU and max commute, gradients included; a quarter of the work).
+    """
+
+    def __init__(self, config: ModelConfig, cin: int, cout: int, residual: bool = False, act: bool = True):
         super().__init__()
         assert not residual or cin == cout, "a residual layer keeps the channel count"
         self.depthwise = nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False)
         self.pointwise = nn.Conv2d(cin, cout, 1, bias=False)
         self.norm = _norm(config, cout)
         self.residual = residual
+        self.act = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.norm(self.pointwise(self.depthwise(x)))
-        return F.relu(x + y if self.residual else y, inplace=True)
+        if self.residual:
+            y = y.add_(x)  # in place: the norm's backward needs its input, not its output
+        return F.relu(y, inplace=True) if self.act else y
 
 
 class FeatureExtractor(nn.Module):
@@ -126,7 +157,11 @@ class FeatureExtractor(nn.Module):
             [SeparableConv(config, c2, c3), *res[:split]],
             res[split:],
         ]
-        self.stages = nn.ModuleList(nn.Sequential(*stage, nn.MaxPool2d(2)) for stage in layers)
+        for stage in layers:
+            if stage:
+                stage[-1].act = False  # ReLU after the pool: relu(maxpool(x)) == maxpool(relu(x))
+        self.stages = nn.ModuleList(
+            nn.Sequential(*stage, nn.MaxPool2d(2), *([nn.ReLU(inplace=True)] if stage else [])) for stage in layers)
         # Fixed input normalisation folded into one multiply-add: x * scale + shift.
         mean = torch.tensor(config.mean).view(1, 3, 1, 1)
         std = torch.tensor(config.std).view(1, 3, 1, 1)

@@ -72,3 +72,48 @@ def test_functional_call_for_maml():
     outer = torch.func.functional_call(detector, adapted, (images,))[0].square().mean()
     outer.backward()
     assert detector.extractor.stages[0][0].depthwise.weight.grad is not None
+
+
+def _plain_extractor(extractor: FeatureExtractor, images: torch.Tensor) -> torch.Tensor:
+    """The extractor's maths written plainly (NCHW, conv 1x1, x + y then ReLU, ReLU before the pool)."""
+    config = extractor.config
+    mean = torch.tensor(config.mean).view(1, 3, 1, 1)
+    std = torch.tensor(config.std).view(1, 3, 1, 1)
+    x = (images.float() - mean) / std
+    for stage in extractor.stages:
+        for layer in stage:
+            if isinstance(layer, torch.nn.MaxPool2d):
+                x = torch.nn.functional.max_pool2d(x, 2)
+            elif not isinstance(layer, torch.nn.ReLU):
+                y = layer.norm(layer.pointwise(layer.depthwise(x)))
+                x = torch.relu(x + y if layer.residual else y)
+    return x
+
+
+def test_training_path_has_the_plain_maths():
+    """The layers as built (in-place residual add, ReLU after the pool): outputs and every
+    gradient equal the plain layers'."""
+    torch.manual_seed(0)
+    detector = BallDetector()
+    images = torch.randint(0, 256, (6, 3, 32, 32), dtype=torch.uint8)
+    features = detector.extractor(images)
+    plain = _plain_extractor(detector.extractor, images)
+    torch.testing.assert_close(features, plain, rtol=1e-4, atol=1e-5)
+    weights = torch.randn_like(plain)
+    params = list(detector.extractor.parameters())
+    ours = torch.autograd.grad((features * weights).sum(), params)
+    ref = torch.autograd.grad((plain * weights).sum(), params)
+    for (name, _), a, b in zip(detector.extractor.named_parameters(), ours, ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * b.abs().max().item(), msg=name)  # float rounding
+    with torch.no_grad():
+        torch.testing.assert_close(detector.extractor(images), features.detach())
+
+
+def test_relu_sits_after_each_pool():
+    extractor = FeatureExtractor()
+    for stage in extractor.stages:
+        assert isinstance(stage[-2], torch.nn.MaxPool2d) and isinstance(stage[-1], torch.nn.ReLU)
+        assert not stage[-3].act and all(layer.act for layer in stage[:-3])
+    empty = FeatureExtractor(ModelConfig(backbone_layers=0))
+    assert len(empty.stages[2]) == 1  # a stage without layers is only its pool
+    assert empty(torch.rand(2, 3, 32, 32) * 255).shape == (2, 32, 4, 4)
