@@ -299,7 +299,7 @@ stages:
     cmd: >-
       python -m pipeline detect --chosen metrics/results.json --input data/frames
       --manifest data/splits/manifest.csv --split test --labels data/labels/refined/labels.parquet
-      --out reports/detect/demo --draw --metrics reports/detect/metrics.json --name "demo test frames"
+      --out reports/detect/demo --draw --metrics reports/detect/metrics.json --name "test split"
     deps:
       - reports/params/check.json
       - metrics/results.json

@@ -37,6 +37,7 @@ import logging
 import math
 import random
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -342,7 +343,20 @@ class _Live:
         from dvclive import Live
 
         logging.getLogger("dvclive").setLevel(logging.WARNING)
-        self.live = Live(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
+        try:
+            self.live = Live(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
+        except Exception as exc:  # noqa: BLE001 - e.g. scmrepo's SCMError in a Git repo without commits
+            warnings.warn(f"dvclive could not look at the Git / DVC repository ({type(exc).__name__}: {exc}); "
+                          "logging without it", stacklevel=2)
+
+            class RepoFreeLive(Live):
+                """dvclive without its Git / DVC lookups, which serve only experiments (off here):
+                the same files."""
+
+                def _init_dvc(self):
+                    pass
+
+            self.live = RepoFreeLive(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
         for row in history:
             self.log(row)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pandas as pd
@@ -233,3 +234,26 @@ def test_optimizer_is_fused_adamw_on_the_cpu():
             opt.step()
     for (name, a), b in zip(model.state_dict().items(), plain_model.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_dvclive_logs_in_a_git_repository_without_commits(tmp_path, monkeypatch):
+    # A teammate's fresh `git init && dvc init` project: dvclive's own repository lookup raises
+    # there (scmrepo's "Empty git repo"); the curves must still be logged, not the run lost.
+    import shutil
+    import subprocess
+
+    from pipeline.training import _Live
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(["dvc", "init", "-q"], cwd=tmp_path, check=True)
+    monkeypatch.chdir(tmp_path)
+    with pytest.warns(UserWarning, match="dvclive could not look at the Git"):
+        live = _Live(tmp_path / "live", [{"epoch": 0, "train_loss": 1.0, "val_loss": 2.0}])
+    live.log({"epoch": 1, "train_loss": 0.5, "val_loss": 1.5})
+    live.close()
+    assert json.loads((tmp_path / "live" / "metrics.json").read_text()) == {"train_loss": 0.5, "val_loss": 1.5,
+                                                                             "step": 1}
+    assert (tmp_path / "live" / "plots" / "metrics" / "val_loss.tsv").read_text().splitlines()[1:] == [
+        "0\t2.0", "1\t1.5"]
