@@ -117,14 +117,19 @@ SECTIONS = {
 }
 
 
-def _problems(check) -> list[str]:
+def _problems(check, *args) -> list[str]:
+    """The problem lines of the ParamsError ``check(*args)`` raises (none when it does not)."""
     try:
-        check()
+        check(*args)
     except ParamsError as exc:
         text = str(exc)
         head = "invalid settings:\n"
         return [line.strip() for line in text[len(head):].splitlines()] if text.startswith(head) else [text]
     return []
+
+
+def _build_section(cls, params_path: Path, section: str):
+    return build(cls, load_section(params_path, section), section)
 
 
 def check_file(params_path: str | Path) -> list[str]:
@@ -137,7 +142,7 @@ def check_file(params_path: str | Path) -> list[str]:
     from pipeline import finetune, maml, pretrain
 
     params_path = Path(params_path)
-    problems = _problems(lambda: load_section(params_path, "simulate"))  # the file: missing, not YAML, ...
+    problems = _problems(load_section, params_path, "simulate")  # the file: missing, not YAML, ...
     if problems:
         return problems
     data = yaml.safe_load(params_path.read_text())
@@ -147,19 +152,21 @@ def check_file(params_path: str | Path) -> list[str]:
             continue
         module, name = target.split(":")
         cls = getattr(importlib.import_module(module), name)
-        problems += _problems(lambda: build(cls, load_section(params_path, section), section))
-    pretext_problems = _problems(lambda: build(pretrain.PretextParams, load_section(params_path, "pretext"),
-                                               "pretext"))
+        problems += _problems(_build_section, cls, params_path, section)
+    pretext_problems = _problems(_build_section, pretrain.PretextParams, params_path, "pretext")
     tasks: list[str] = []
     if pretext_problems:
         problems += pretext_problems
     else:
         tasks = list(build(pretrain.PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
         for task in tasks:
-            problems += [p for p in _problems(lambda: pretrain.load_config(params_path, task)) if p not in problems]
-    problems += _problems(lambda: maml.load_config(params_path))
-    problems += [p for p in _problems(lambda: finetune.load_config(params_path)) if p not in problems]
-    config, _ = build_checked(finetune.FinetuneConfig, load_section(params_path, "finetune"), "finetune")
+            problems += [p for p in _problems(pretrain.load_config, params_path, task) if p not in problems]
+    problems += _problems(maml.load_config, params_path)
+    problems += [p for p in _problems(finetune.load_config, params_path) if p not in problems]
+    try:
+        config, _ = build_checked(finetune.FinetuneConfig, load_section(params_path, "finetune"), "finetune")
+    except ParamsError:  # the section is not a mapping: reported above
+        return problems
     known = {finetune.RANDOM, "maml", *tasks}
     unknown = [i for i in config.inits if i not in known]
     if unknown and not pretext_problems:

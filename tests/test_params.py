@@ -52,6 +52,15 @@ def test_every_problem_of_every_section_in_one_message(tmp_path, capsys):
     assert not (tmp_path / "ok.json").exists()
 
 
+def test_a_section_that_is_not_a_mapping(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text("pretext: 3\nfinetune: [1]\ndetect: {nms_iou: 2}\n")
+    problems = check_file(path)
+    assert sum("section 'pretext' must be a mapping" in p for p in problems) == 1
+    assert any("section 'finetune' must be a mapping" in p for p in problems)
+    assert any(p.startswith("detect.nms_iou") for p in problems)
+
+
 @pytest.mark.parametrize("text, message", [("simulate: [1, 2\n", "not valid YAML"), ("- a\n", "mapping"),
                                            ("simulate: 3\n", "must be a mapping")])
 def test_a_broken_file_is_one_clear_problem(tmp_path, text, message):
