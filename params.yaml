@@ -129,7 +129,7 @@ detect:                  # full-frame detection with the patch model
   score_threshold: 0.1   # kept in detections.parquet (low: AP integrates over scores)
   draw_threshold: 0.5    # drawn on overlays
   nms_iou: 0.3           # circle IoU; a circle holding another's centre is suppressed too
-  refine_passes: 1       # re-cut each detection's window around its circle at the trained scale, score again
+  refine_passes: 1       # re-cut each detection's window around its circle at the trained scale; mean of the views
   batch_size: 64
   every_nth: 1           # logs / videos: every Nth upper frame (extract's rule; 20 = the frames store's ids)
   # Real labelled frames (images + any annotation export) that stage detect-real scores the chosen

@@ -187,24 +187,36 @@ def circle_nms(circles: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarra
     return np.array(keep, np.int64)
 
 
-def score_windows(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
-    """One pass: the windows through the model, circles in frame pixels, score threshold, NMS;
-    columns (cx, cy, r, score, window_x/y/size), best first."""
+def predict_windows(scorer, rgb: np.ndarray, windows: np.ndarray, batch_size: int = 64
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(ball probability [K], circle [K, 3] in frame pixels) of each window, through the model
+    in batches: cx = window_x + x * side, cy = window_y + y * side, r = r * side."""
     size = scorer.patch_size
     windows = np.asarray(windows, np.float64).reshape(-1, 3)
     probs, xyrs = [], []
-    for start in range(0, len(windows), config.batch_size):
-        prob, xyr = scorer(crop_windows(rgb, windows[start:start + config.batch_size], size))
+    for start in range(0, len(windows), batch_size):
+        prob, xyr = scorer(crop_windows(rgb, windows[start:start + batch_size], size))
         probs.append(np.asarray(prob, np.float64).reshape(-1))
         xyrs.append(np.asarray(xyr, np.float64).reshape(-1, 3))
     prob = np.concatenate(probs) if probs else np.zeros(0)
     xyr = np.concatenate(xyrs) if xyrs else np.zeros((0, 3))
     side = windows[:, 2]
-    circles = np.stack([windows[:, 0] + xyr[:, 0] * side, windows[:, 1] + xyr[:, 1] * side, xyr[:, 2] * side], 1)
+    return prob, np.stack([windows[:, 0] + xyr[:, 0] * side, windows[:, 1] + xyr[:, 1] * side, xyr[:, 2] * side], 1)
+
+
+def select(prob: np.ndarray, circles: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
+    """Score threshold, then NMS: columns (cx, cy, r, score, window_x/y/size), best first."""
     keep = np.flatnonzero(prob >= config.score_threshold)
     keep = keep[circle_nms(circles[keep], prob[keep], config.nms_iou)]
     return {"cx": circles[keep, 0], "cy": circles[keep, 1], "r": circles[keep, 2], "score": prob[keep],
-            "window_x": windows[keep, 0], "window_y": windows[keep, 1], "window_size": side[keep]}
+            "window_x": windows[keep, 0], "window_y": windows[keep, 1], "window_size": windows[keep, 2]}
+
+
+def score_windows(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig) -> dict[str, np.ndarray]:
+    """One pass: the windows through the model, then :func:`select`."""
+    windows = np.asarray(windows, np.float64).reshape(-1, 3)
+    prob, circles = predict_windows(scorer, rgb, windows, config.batch_size)
+    return select(prob, circles, windows, config)
 
 
 def recentred_windows(found: dict[str, np.ndarray], width: int, height: int, ball_share: float) -> np.ndarray:
@@ -219,17 +231,22 @@ def recentred_windows(found: dict[str, np.ndarray], width: int, height: int, bal
 def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig,
                  ball_share: float = 0.5) -> dict[str, np.ndarray]:
     """The detections of one frame (see :func:`score_windows`). Then ``config.refine_passes``
-    times: each detection's window re-cut around its predicted circle at the trained scale and
-    scored again. A proposal rarely frames the ball as training did (off-centre, wrong scale);
-    re-centred, the model sees it as it learnt it, and its circle and probability improve
-    (RoboEireann full-frame AP@0.5 0.089 -> 0.146 with the demo model; a second pass overshot on
-    the demo)."""
+    times: each detection's window re-cut around its circle at the trained scale (a proposal
+    rarely frames the ball as training did) and scored again; a detection's circle and score
+    are the mean over its views, then threshold and NMS again. Measured on two demo-trained
+    models: the mean of two views gave RoboEireann AP@0.5 0.075 -> 0.104 and 0.089 -> 0.129
+    without losing demo mAP@0.70:0.95 (0.030 -> 0.031, 0.053 -> 0.064); the second view alone
+    swung that mAP from 0.071 to 0.011 between the two models."""
     found = score_windows(scorer, rgb, windows, config)
     height, width = rgb.shape[:2]
-    for _ in range(config.refine_passes):
+    for views in range(1, config.refine_passes + 1):
         if len(found["score"]) == 0:
             break
-        found = score_windows(scorer, rgb, recentred_windows(found, width, height, ball_share), config)
+        windows = recentred_windows(found, width, height, ball_share)
+        prob, circles = predict_windows(scorer, rgb, windows, config.batch_size)
+        before = np.stack([found["cx"], found["cy"], found["r"]], 1)
+        found = select((found["score"] * views + prob) / (views + 1), (before * views + circles) / (views + 1),
+                       windows, config)
     return found
 
 

@@ -23,6 +23,7 @@ from pipeline.detect import (
     frame_ap,
     iter_frames,
     load_scorer,
+    predict_windows,
     recentred_windows,
     run_detect,
     score_windows,
@@ -206,9 +207,14 @@ def test_the_refine_pass_rescores_windows_recentred_at_the_trained_scale():
     assert inside.any() and np.allclose(corner[inside] + side[inside] / 2, centres[inside])
     refined = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, refine_passes=1),
                            0.5)
-    again = score_windows(scorer, rgb, recentred, config)
-    for k in ("cx", "cy", "r", "score", "window_size"):
-        assert np.allclose(refined[k], again[k]), k
+    # Each detection: the mean of its two views (first window, re-centred window).
+    prob, circles = predict_windows(scorer, rgb, recentred, 64)
+    mean_prob = (first["score"] + prob) / 2
+    mean_circle = (np.stack([first["cx"], first["cy"], first["r"]], 1) + circles) / 2
+    order = np.argsort(-mean_prob, kind="stable")
+    assert np.allclose(refined["score"], mean_prob[order])
+    assert np.allclose(np.stack([refined["cx"], refined["cy"], refined["r"]], 1), mean_circle[order])
+    assert np.allclose(refined["window_size"], recentred[order, 2])
     none = detect_frame(scorer, rgb, windows, DetectConfig(score_threshold=0.0, nms_iou=1.0, refine_passes=0))
     assert np.allclose(none["score"], first["score"])
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-import yaml
+from project import make_project, set_params
 
 from pipeline import schema
 from pipeline.store import FramesStore, read_table
@@ -29,23 +29,10 @@ def run(cmd: list[str], cwd: Path) -> str:
 @pytest.fixture
 def project(tmp_path: Path) -> Path:
     """A copy of the project (code, dvc.yaml, params.yaml) in its own git + DVC repository."""
-    repo = tmp_path / "repo"
-    repo.mkdir()
-    for name in ("pipeline", "dvc.yaml", "params.yaml", ".dvc"):
-        src = ROOT / name
-        if src.is_dir():
-            shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__", "tmp", "cache"))
-        else:
-            shutil.copy(src, repo / name)
-    (repo / "data").mkdir()
-    shutil.copy(ROOT / "data" / ".gitignore", repo / "data" / ".gitignore")  # outputs are the stages' to make
-    params = yaml.safe_load((repo / "params.yaml").read_text())
     # 4 logs over 2 conditions: formats alternate per round of conditions (bhuman, bhuman, mcap, mcap).
-    params["simulate"].update(logs=4, frames_per_log=20, environments=["indoor", "outdoor_sun"])
-    params["extract"].update(every_nth=10)
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    run(["git", "init", "-q"], repo)
-    return repo
+    return make_project(tmp_path / "repo", {"simulate": {"logs": 4, "frames_per_log": 20,
+                                                         "environments": ["indoor", "outdoor_sun"]},
+                                            "extract": {"every_nth": 10}})
 
 
 def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(project: Path):
@@ -70,16 +57,9 @@ def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(pro
     assert "up to date" in status
 
 
-def _set_params(repo: Path, **sections: dict) -> None:
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    for section, values in sections.items():
-        params[section].update(values)
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-
-
 def test_dvc_repro_split_then_share_the_splits_through_a_remote(project: Path, tmp_path: Path):
     # Six logs per condition's worth of groups: 3 per condition over 2 conditions -> 1/1/1 each.
-    _set_params(project, simulate={"logs": 6, "frames_per_log": 60}, extract={"every_nth": 10})
+    set_params(project, dict(simulate={"logs": 6, "frames_per_log": 60}, extract={"every_nth": 10}))
     out = run(["dvc", "repro", "split"], project)
     for stage in ("simulate", "extract", "prelabel", "demo-refined", "refine", "split"):
         assert f"Running stage '{stage}'" in out
@@ -108,9 +88,9 @@ SHARED = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/spl-roboeireann (real NAO frames) is not here")
 def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
     # The README's recipe for a folder of images with YOLO labels as the refined set.
-    _set_params(project, simulate={"logs": 1, "frames_per_log": 20, "environments": ["indoor"]},
-                extract={"input": str(SHARED / "images")}, refine={"refined": str(SHARED / "labels")},
-                split={"group_by": "sequence"})
+    set_params(project, dict(simulate={"logs": 1, "frames_per_log": 20, "environments": ["indoor"]},
+                             extract={"input": str(SHARED / "images")}, refine={"refined": str(SHARED / "labels")},
+                             split={"group_by": "sequence"}))
     run(["dvc", "repro", "split"], project)
     manifest = pd.read_csv(project / "data" / "splits" / "manifest.csv")
     assert manifest["frame_id"].nunique() == 291
@@ -125,5 +105,5 @@ def test_pretext_tasks_in_params_are_the_pretrain_stages(project: Path):
         return {line.split()[0] for line in run(["dvc", "stage", "list"], project).splitlines() if line.strip()}
 
     assert {"pretrain@colorization", "pretrain@edge", "pretrain@triplet"} <= stages()
-    _set_params(project, pretext={"tasks": ["edge"]})
+    set_params(project, dict(pretext={"tasks": ["edge"]}))
     assert {s for s in stages() if s.startswith("pretrain")} == {"pretrain@edge"}

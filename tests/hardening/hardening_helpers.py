@@ -13,7 +13,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import yaml
+import project
+from project import set_params  # noqa: F401 - re-exported for the tests
 
 ROOT = Path(__file__).resolve().parents[2]
 # Temporaries and backups of pipeline.store: ".<name>.<pid>.<random>.tmp", ".<name>.old-<pid>".
@@ -35,30 +36,9 @@ def run(cmd: list[str], cwd: Path, timeout: float = 600, check: bool = True) -> 
     return done
 
 
-def set_params(repo: Path, sections: dict) -> None:
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    for section, values in sections.items():
-        params[section].update(values)
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-
-
 def make_project(repo: Path, sections: dict | None = None) -> Path:
-    """A copy of the project (code, dvc.yaml, params.yaml) in its own git + DVC repository,
-    with one commit (dvclive reads the HEAD revision of the Git repository it runs in)."""
-    repo.mkdir(parents=True)
-    for name in ("pipeline", "dvc.yaml", "params.yaml", ".dvc"):
-        src = ROOT / name
-        if src.is_dir():
-            shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__", "tmp", "cache"))
-        else:
-            shutil.copy(src, repo / name)
-    (repo / "data").mkdir()
-    shutil.copy(ROOT / "data" / ".gitignore", repo / "data" / ".gitignore")
-    set_params(repo, {**SMALL, **(sections or {})})
-    run(["git", "init", "-q"], repo)
-    run(["git", "add", "-A"], repo)
-    run(["git", "-c", "user.name=test", "-c", "user.email=test@example.org", "commit", "-qm", "scratch"], repo)
-    return repo
+    """A scratch copy of the project on the small preset (plus ``sections``)."""
+    return project.make_project(repo, {**SMALL, **(sections or {})})
 
 
 def copy_project(src: Path, dst: Path) -> Path:
