@@ -3,16 +3,17 @@
 Two generators behind one interface (``generator(rgb) -> (K, 3) float64 windows``, with a
 ``name``), both built by :func:`make_generator` from the ``detect`` params:
 
-* ``classical``: where a ball can be. The field colour is fitted per frame exactly as the
-  classical labeller does (``pipeline.labelers.classical``: chromaticity histogram, field mask,
-  convex hull of the field); candidates are (1) centres of non-field blobs on the field with
-  circle evidence (local maxima of the distance transform, i.e. inscribed circles) next to dark
-  pixels (the ball's black patches), (2) scale-normalised LoG blobs (``patches.hard_candidates``,
-  dark or white spots) on the field, (3) the remaining inscribed-circle maxima. Each blob of
-  radius r gives windows of side ``2 r / ball_share x m`` for every m in ``classical_scales``
-  (multi-scale: the blob radius is only an estimate), placed exactly as the patches stage
-  places a positive around a ball. Without a field (no green found) the LoG blobs of the whole
-  frame are used. At most ``max_candidates`` windows per frame, strongest blobs first.
+* ``classical``: where a ball can be, by the classical labeller's own evidence
+  (``pipeline.labelers.classical``): the frame's field segmentation, its ball candidates
+  (inscribed circles of non-field blobs with dark patches inside), each refined and scored at
+  full resolution (``ClassicalLabeller.ball_evidence``); ranked (1) scored circles, best first,
+  (2) scale-normalised LoG blobs (``patches.hard_candidates``, dark or white spots) on the
+  field, (3) the circles the labeller's hard rules reject. Each blob of radius r gives windows
+  of side ``2 r / ball_share x m`` for every m in ``classical_scales`` (multi-scale: the radius
+  is an estimate), placed exactly as the patches stage places a positive around a ball.
+  Without a field (no green found) the LoG blobs of the whole frame are used. At most
+  ``max_candidates`` windows per frame. Ranking by dark pixels at a blob's centre instead put
+  the carpet's dark speckles first on real frames and missed 80 % of the RoboEireann balls.
 * ``sliding``: a dense multi-scale grid, window sides ``sliding_scales`` x frame height, step
   ``sliding_stride`` x side, the last row / column aligned to the frame edge. No cap (a cap
   would drop the bottom of the image); this is the recall baseline, slow by construction.
@@ -113,19 +114,18 @@ class ClassicalProposals:
         if seg is None:
             return log_blobs[:n_blobs]
         rgb = np.ascontiguousarray(rgb, np.uint8)
-        scored, unscored = [], []
+        scored, unscored = [], []  # (score, circle) refined and scored; circles the hard rules reject
         for cx, cy, rr in ball_candidates(seg, self.cfg, n_blobs):
             d = self.labeller.ball_evidence(rgb, cx, cy, max(rr, self.cfg.min_ball_radius), seg.field)
-            if d is None:
-                unscored.append((cx, cy, rr))
+            if d is not None and d.score > 0:
+                scored.append((d.score, (d.cx, d.cy, d.r)))
             else:
-                (scored if d.score > 0 else unscored).append((d.score, d.cx, d.cy, d.r))
+                unscored.append((cx, cy, rr) if d is None else (d.cx, d.cy, d.r))
         scored.sort(key=lambda c: -c[0])  # stable: equal scores keep the larger-circle-first order
-        unscored = [c[1:] if len(c) == 4 else c for c in unscored]
         lx = np.clip((log_blobs[:, 0] / seg.sx).astype(int), 0, seg.region.shape[1] - 1)
         ly = np.clip((log_blobs[:, 1] / seg.sy).astype(int), 0, seg.region.shape[0] - 1)
         on_field = log_blobs[seg.region[ly, lx] > 0]
-        ranked = [c[1:] for c in scored] + on_field.tolist() + unscored
+        ranked = [c for _, c in scored] + on_field.tolist() + unscored
         kept: list[tuple[float, float, float]] = []
         for cx, cy, rr in ranked:
             if any((cx - a) ** 2 + (cy - b) ** 2 < (0.7 * max(rr, c)) ** 2 for a, b, c in kept):
