@@ -343,10 +343,10 @@ class FrameTruth:
 
         self.path = Path(path)
         self.config = refine_config or RefineConfig()
-        self.images = None
+        self.images = None  # an export's images; None for a LABELS table
+        self._ids: set[str] = set()  # frames matched to an export's images
         if self.path.is_file() and self.path.suffix == ".parquet":
             self._table = store.read_table(self.path, schema.LABELS)
-            self._ids = set(self._table["frame_id"])
             return
         if not self.path.exists():
             raise InputError(self.path, "no such labels file or annotation export")
@@ -359,7 +359,6 @@ class FrameTruth:
         self._find = frame_finder(pd.DataFrame({"original_name": [im.name for im in self.images],
                                                 "frame_id": [str(i) for i in range(len(self.images))]}))
         self._rows: list[dict] = []
-        self._ids: set[str] = set()
         self._table = None
 
     def follow(self, frames: Iterable[Frame]) -> Iterator[Frame]:
