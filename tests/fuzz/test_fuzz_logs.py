@@ -191,13 +191,19 @@ def test_bhuman_every_cut(bhuman_logs, tmp_path, name):
 @pytest.mark.parametrize("name", ["robot-jpeg", "simrobot-raw", "snappy-jpeg"])
 def test_bhuman_every_size_field_huge(bhuman_logs, tmp_path, name):
     valid, fields, _ = bhuman_logs[name]
-    path = tmp_path / "huge.log"
+    overwrite_size_fields(valid, fields, (0xFFFFFFFF, 0x7FFFFFFF, 0x00FFFFFF, len(valid)), tmp_path / "huge.log",
+                          "bhuman (size fields)")
+
+
+def overwrite_size_fields(valid: bytes, fields, values, path: Path, reader: str) -> None:
+    """Each (offset, width) size / count field of ``valid`` set to each of ``values`` (little
+    endian, truncated to the field's width), one case each."""
     for at, width in fields:
-        for value in (0xFFFFFFFF, 0x7FFFFFFF, 0x00FFFFFF, len(valid)):
+        for value in values:
             out = bytearray(valid)
             out[at : at + width] = (value & ((1 << 8 * width) - 1)).to_bytes(width, "little")
             path.write_bytes(bytes(out))
-            run_case("bhuman (size fields)", path, consume)
+            run_case(reader, path, consume)
 
 
 # --- MCAP -------------------------------------------------------------------------------------
@@ -292,13 +298,8 @@ def test_mcap_every_cut(mcap_logs, tmp_path, name):
 @pytest.mark.parametrize("name", ["foxglove-raw-json-none", "ros2-image-none", "foxglove-compressed-protobuf-zstd"])
 def test_mcap_every_size_field_huge(mcap_logs, tmp_path, name):
     valid, fields = mcap_logs[name]
-    path = tmp_path / "huge.mcap"
-    for at, width in fields:
-        for value in (0xFFFFFFFFFFFFFFFF, 0xFFFFFFFF, 0x7FFFFFFF, len(valid)):
-            out = bytearray(valid)
-            out[at : at + width] = (value & ((1 << 8 * width) - 1)).to_bytes(width, "little")
-            path.write_bytes(bytes(out))
-            run_case("mcap (size fields)", path, consume)
+    overwrite_size_fields(valid, fields, (0xFFFFFFFFFFFFFFFF, 0xFFFFFFFF, 0x7FFFFFFF, len(valid)),
+                          tmp_path / "huge.mcap", "mcap (size fields)")
 
 
 _U32 = st.one_of(st.integers(0, 64), st.sampled_from([0x7FFFFFFF, 0x80000000, 0xFFFFFFFF, 1 << 20, 1 << 16]),
