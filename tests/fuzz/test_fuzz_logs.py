@@ -158,25 +158,16 @@ def test_bhuman_fixtures_are_valid(bhuman_logs, tmp_path, name):
     assert run_case("bhuman (fixtures)", path, consume) == "ok"
 
 
+@pytest.mark.parametrize("region", ["whole", "queue"])
 @SETTINGS
 @given(data=st.data())
-def test_fuzz_bhuman(bhuman_logs, tmp_path, data):
+def test_fuzz_bhuman(bhuman_logs, tmp_path, region, data):
+    """Damage anywhere, or in the message queue only (past the header most damage ends in)."""
     name = data.draw(st.sampled_from(sorted(bhuman_logs)), label="fixture")
     valid, fields, queue_at = bhuman_logs[name]
     path = tmp_path / "fuzz.log"
-    path.write_bytes(data.draw(damaged(valid, fields), label="bytes"))
-    run_case("bhuman", path, consume)
-
-
-@SETTINGS
-@given(data=st.data())
-def test_fuzz_bhuman_queue(bhuman_logs, tmp_path, data):
-    """Damage in the message queue only, past the header most damage ends in."""
-    name = data.draw(st.sampled_from(sorted(bhuman_logs)), label="fixture")
-    valid, fields, queue_at = bhuman_logs[name]
-    path = tmp_path / "fuzz.log"
-    path.write_bytes(data.draw(damaged(valid, fields, start=queue_at), label="bytes"))
-    run_case("bhuman (queue)", path, consume)
+    path.write_bytes(data.draw(damaged(valid, fields, start=queue_at if region == "queue" else 0), label="bytes"))
+    run_case("bhuman" if region == "whole" else "bhuman (queue)", path, consume)
 
 
 @pytest.mark.parametrize("name", ["robot-raw", "simrobot-jpeg", "snappy-raw"])
