@@ -217,9 +217,10 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         f"(channels {list(cfg.channels)}, {cfg.backbone_layers} residual layers, {cfg.norm} norm) and two heads "
         "(ball / no ball; ball centre and radius).", "",
         "## Training data", "",
-        f"- fine-tuned on {run.get('train_patches', '?')} training patches ({s}x{s}) of the demo's simulated "
-        "NAO logs (four conditions: indoor, outdoor sun, dusk, white balance), cut around refined labels, with "
-        "random and hard (ball-like blob) negatives; train / val / test split by whole logs",
+        f"- fine-tuned on {run.get('train_patches', '?')} training patches ({s}x{s}) of the split stage's "
+        "train split (`data/splits`; on `dvc repro`'s default data, the demo's simulated NAO logs in four "
+        "conditions), cut around the refined labels, with random and hard (ball-like blob) negatives; "
+        "train / val / test keep whole groups (logs, image sequences) apart",
         f"- best epoch {run.get('best_epoch', '?')}; label fraction {run.get('fraction', '?')}",
         f"- test set: {protocol.get('test_patches', '?')} patches, {protocol.get('balls', '?')} balls, "
         f"{protocol.get('random_negatives', '?')} random + {protocol.get('hard_negatives', '?')} hard negatives "
