@@ -21,4 +21,11 @@ class InputError(PipelineError):
 
 
 class ParamsError(PipelineError):
-    """Invalid settings in params.yaml or on the command line; lists every problem at once."""
+    """Invalid settings in params.yaml or on the command line; lists every problem at once.
+
+    ``problems``: one line per problem (``section.key: what is wrong``), or a single message."""
+
+    def __init__(self, problems: list[str] | str):
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__(problems if isinstance(problems, str)
+                         else "invalid settings:\n  " + "\n  ".join(self.problems))

@@ -161,7 +161,7 @@ class MamlParams:
     def checked(self) -> MamlParams:
         problems = self.validate()
         if problems:
-            raise ParamsError("invalid settings:\n  " + "\n  ".join(f"maml.{p}" for p in problems))
+            raise ParamsError([f"maml.{p}" for p in problems])
         return self
 
 
@@ -553,7 +553,7 @@ def load_config(params_path: str | Path, overrides: dict | None = None) -> MamlP
     """The ``maml`` section of ``params_path`` (+ overrides, None = not given), checked."""
     from pipeline.params import stage_config
 
-    return stage_config(MamlParams, params_path, "maml", overrides).checked()
+    return stage_config(MamlParams, params_path, "maml", overrides)  # build ran validate()
 
 
 def build_detector(params: MamlParams, patch_size: int) -> tuple[BallDetector, dict]:

@@ -64,7 +64,7 @@ def build(cls, values: dict, section: str):
     """
     obj, problems = build_checked(cls, values, section)
     if problems:
-        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+        raise ParamsError(problems)
     return obj
 
 
@@ -122,9 +122,7 @@ def _problems(check, *args) -> list[str]:
     try:
         check(*args)
     except ParamsError as exc:
-        text = str(exc)
-        head = "invalid settings:\n"
-        return [line.strip() for line in text[len(head):].splitlines()] if text.startswith(head) else [text]
+        return exc.problems
     return []
 
 

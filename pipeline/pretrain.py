@@ -102,7 +102,7 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
     config = PretrainConfig(task=task, task_params=task_section, train=train, model=pretext.model_config())
     problems += [f"pretext.{p}" for p in config.validate()]
     if problems:
-        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+        raise ParamsError(problems)
     return config
 
 
@@ -164,7 +164,7 @@ def pretrain(splits_dir: str | Path, task_name: str, out_checkpoint: str | Path,
         config = replace(config, task=task_name)
     problems = config.validate()
     if problems:
-        raise ParamsError("invalid settings:\n  " + "\n  ".join(problems))
+        raise ParamsError(problems)
     out_checkpoint = Path(out_checkpoint)
     state_path = Path(state_path) if state_path else default_state_path(out_checkpoint)
     data = data if data is not None else load_splits(splits_dir)

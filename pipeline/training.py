@@ -47,7 +47,7 @@ import pandas as pd
 import torch
 from torch import nn
 
-from pipeline.errors import InputError, PipelineError
+from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models.task import Task
 from pipeline.store import atomic_file
 
@@ -101,7 +101,7 @@ class TrainConfig:
     def checked(self) -> TrainConfig:
         problems = self.validate()
         if problems:
-            raise PipelineError("invalid training settings:\n  " + "\n  ".join(f"train.{p}" for p in problems))
+            raise ParamsError([f"train.{p}" for p in problems])
         return self
 
 
