@@ -84,6 +84,7 @@ train:                   # the one training loop (pretext, fine-tuning)
   device: auto           # auto = CUDA when present
   amp: true              # mixed precision, CUDA only
   threads: 0             # 0 = torch's default
+  fused_kernels: true    # CPU: fused C++ kernel for the separable layers (built on first use; falls back)
   max_batches_per_epoch: 0   # 0 = all
 
 maml:                    # meta-learning over deployment conditions -> models/pretext/maml.pt

@@ -68,6 +68,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig  # noqa: E402
+from pipeline.models.detector import fused_layers  # noqa: E402
 from pipeline.pretext import TASKS  # noqa: E402
 from pipeline.pretext.common import grayscale  # noqa: E402
 from pipeline.training import PatchData, TrainConfig, make_optimizer  # noqa: E402
@@ -98,19 +99,24 @@ class RefResidual(nn.Module):
         return torch.relu(x + self.body(x))
 
 
-def ref_separable(cin: int, cout: int, residual: bool = False) -> nn.Module:
+def ref_norm(config: ModelConfig, channels: int) -> nn.Module:
+    """The model's own normalisation (GroupNorm by default), as the model builds it."""
+    return nn.GroupNorm(config.norm_groups, channels) if config.norm == "group" else nn.BatchNorm2d(channels)
+
+
+def ref_separable(config: ModelConfig, cin: int, cout: int, residual: bool = False) -> nn.Module:
     body = nn.Sequential(nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
-                         nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout))
+                         nn.Conv2d(cin, cout, 1, bias=False), ref_norm(config, cout))
     return RefResidual(body) if residual else nn.Sequential(body, nn.ReLU())
 
 
 def ref_extractor(config: ModelConfig) -> nn.Sequential:
     c1, c2, c3 = config.channels
     split = config.backbone_layers // 3
-    res = [ref_separable(c3, c3, True) for _ in range(config.backbone_layers)]
+    res = [ref_separable(config, c3, c3, True) for _ in range(config.backbone_layers)]
     return nn.Sequential(RefNormalize(config),
-                         ref_separable(3, c1), ref_separable(c1, c2), nn.MaxPool2d(2),
-                         ref_separable(c2, c3), *res[:split], nn.MaxPool2d(2),
+                         ref_separable(config, 3, c1), ref_separable(config, c1, c2), nn.MaxPool2d(2),
+                         ref_separable(config, c2, c3), *res[:split], nn.MaxPool2d(2),
                          *res[split:], nn.MaxPool2d(2))
 
 
@@ -197,12 +203,15 @@ def make_step(task, model, data: PatchData, batch: int, device: torch.device, am
     rng = np.random.default_rng(0)
     n = len(data)
 
+    # Ours runs its separable layers as pipeline.training.fit does: fused on the CPU where the kernel builds.
+    fused = not plain_optimizer and device.type == "cpu"
+
     def step():
         index = torch.from_numpy(rng.integers(0, n, batch)).to(device)
         images, labels = data.batch(index)
         if contiguous_input:
             images = images.contiguous()
-        with torch.autocast(device.type, enabled=amp):
+        with torch.autocast(device.type, enabled=amp), fused_layers(fused):
             loss, _ = task.loss(model(images), task.targets(images, labels))
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -227,14 +236,15 @@ def timed(step, steps: int, device: torch.device) -> float:
     return clock() - t
 
 
-def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: int, reference: bool) -> None:
-    config = ModelConfig()
+def run(device: torch.device, models, sizes, steps: int, warmup: int, repeats: int, reference: bool,
+        norm: str = "group") -> None:
+    config = ModelConfig(norm=norm)
     amp = device.type == "cuda"
     data = synthetic_data(4096, config.patch_size, device)
     print(f"\n== {device.type}" + (f" ({torch.cuda.get_device_name()})" if device.type == "cuda" else "")
           + f": torch {torch.__version__}, threads {torch.get_num_threads()}, os.cpu_count() {os.cpu_count()}"
           + (", amp float16" if amp else ", float32")
-          + (", CPU-time clock" if clock is CLOCKS["cpu"] else ""))
+          + (", CPU-time clock" if clock is CLOCKS["cpu"] else "") + f", norm {config.norm} on both sides")
     head = f"{'model':<13}{'batch':>6}{'ours p/s':>12}" + (f"{'ref p/s':>12}{'ratio':>8}" if reference else "")
     print(head)
     ratios = []
@@ -380,6 +390,8 @@ def main(argv=None) -> None:
                    help="wall: elapsed time (default); cpu: this process's CPU time, which time spent waiting "
                         "for a core other jobs hold does not inflate - with --threads 1 the steadiest measure "
                         "on a shared machine (with more threads it counts OpenMP's spinning too)")
+    p.add_argument("--norm", choices=["group", "batch"], default="group",
+                   help="the model's normalisation, used by both sides (default: the model's default, group)")
     p.add_argument("--no-maml", action="store_true", help="skip the MAML section")
     p.add_argument("--no-reference", action="store_true")
     p.add_argument("--maml", action="store_true", help="only the MAML section (the default run includes it)")
@@ -397,7 +409,8 @@ def main(argv=None) -> None:
     clock = CLOCKS[args.clock]
     if not args.maml:
         for device in devices:
-            run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference)
+            run(device, args.models, args.sizes, args.steps, args.warmup, args.repeats, not args.no_reference,
+                args.norm)
     if not args.no_maml:
         run_maml(devices, args.maml_steps, args.maml_iterations, args.maml_threads)
 

@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.models.detector import fused_layers
 from pipeline.models.task import Task
 from pipeline.store import atomic_file
 
@@ -76,6 +77,7 @@ class TrainConfig:
     device: str = "auto"  # auto = CUDA when present, else CPU
     amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
     threads: int = 0  # torch CPU threads; 0 = torch's default
+    fused_kernels: bool = True  # CPU: the separable layers through pipeline.models.fused where it builds
     max_batches_per_epoch: int = 0  # 0 = every batch; caps train and validation batches per epoch
 
     def validate(self) -> list[str]:
@@ -476,7 +478,10 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
 
     live = _Live(Path(live_dir) if live_dir else None, history)
     bar = None
+    layers = contextlib.ExitStack()
     try:
+        if layers.enter_context(fused_layers(config.fused_kernels and device.type == "cpu")):
+            log.info("%s: separable layers run through the fused CPU kernel", task.name)
         if progress:
             from tqdm import tqdm
 
@@ -539,6 +544,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
             if on_epoch_end is not None:
                 on_epoch_end(row)
     finally:
+        layers.close()
         if bar is not None:
             bar.close()
         live.close()

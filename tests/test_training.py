@@ -257,3 +257,30 @@ def test_dvclive_logs_in_a_git_repository_without_commits(tmp_path, monkeypatch)
                                                                              "step": 1}
     assert (tmp_path / "live" / "plots" / "metrics" / "val_loss.tsv").read_text().splitlines()[1:] == [
         "0\t2.0", "1\t1.5"]
+
+
+def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones(tmp_path, monkeypatch):
+    from pipeline.models import fused
+
+    if fused.load() is None:
+        pytest.skip("the fused CPU kernel cannot be built here (no C++ compiler or ninja)")
+    calls = []
+    real = fused.separable_forward
+    monkeypatch.setattr(fused, "separable_forward", lambda *args: calls.append(1) or real(*args))
+    config = TrainConfig(epochs=3, batch_size=8, lr=3e-3, warmup_epochs=0, max_batches_per_epoch=3)
+    for sub in ("fused", "plain"):
+        (tmp_path / sub).mkdir()
+    _, with_kernel = run("edge", config, tmp_path / "fused")
+    assert len(calls) == 3 * (3 + 3) * 6  # epochs x (train + val batches) x the SMALL extractor's layers
+    calls.clear()
+    _, plain = run("edge", TrainConfig(**{**config.__dict__, "fused_kernels": False}), tmp_path / "plain")
+    assert not calls
+    # The same function and gradients, only another order of float operations.
+    for a, b in zip(with_kernel.history, plain.history):
+        assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
+        assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-4)
+    # Outside fit the model runs its PyTorch layers (MAML's second order needs them).
+    model, _ = run("edge", config, tmp_path / "fused")
+    calls.clear()
+    model(tiny_data(4).images)
+    assert not calls

@@ -52,11 +52,16 @@ at one thread, 2-3% slower at two); glibc malloc thresholds (helped both sides a
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from pipeline.models import fused
 
 NORMS = ("group", "batch")
 
@@ -114,6 +119,23 @@ class ModelConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+_FUSED = contextvars.ContextVar("fused_layers", default=False)
+
+
+@contextlib.contextmanager
+def fused_layers(enabled: bool = True) -> Iterator[bool]:
+    """Inside the block, GroupNorm ``SeparableConv`` layers on CPU float32 channels_last input run
+    through the fused kernel of ``pipeline.models.fused`` (same function and gradients, one pass
+    per layer instead of five or six kernels). Yields whether it is on: False where the kernel
+    cannot be built, and the PyTorch layers run. Double backward (MAML's second order) is not
+    supported by the kernel, so only the training loop turns it on; the default is off."""
+    token = _FUSED.set(bool(enabled) and fused.load() is not None)
+    try:
+        yield _FUSED.get()
+    finally:
+        _FUSED.reset(token)
+
+
 def _norm(config: ModelConfig, channels: int) -> nn.Module:
     if config.norm == "group":
         return nn.GroupNorm(config.norm_groups, channels)
@@ -137,6 +159,11 @@ class SeparableConv(nn.Module):
         self.act = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (_FUSED.get() and isinstance(self.norm, nn.GroupNorm) and x.device.type == "cpu"
+                and x.dtype == torch.float32 and x.is_contiguous(memory_format=torch.channels_last)):
+            return fused.separable_forward(x, self.depthwise.weight, self.pointwise.weight, self.norm.weight,
+                                           self.norm.bias, self.norm.num_groups, self.norm.eps, self.residual,
+                                           self.act)
         y = self.norm(self.pointwise(self.depthwise(x)))
         if self.residual:
             y = y.add_(x)  # in place: the norm's backward needs its input, not its output

@@ -1,0 +1,153 @@
+"""Fused CPU kernel for one separable layer (``pipeline.models.detector.SeparableConv``).
+
+The PyTorch layer runs four to six kernels over tiny per-sample maps (16x16x32 floats = 32 KB),
+so on the CPU it is dominated by memory passes and per-call overhead. The C++ extension in
+``csrc/separable.cpp`` runs depthwise 3x3 -> pointwise 1x1 -> GroupNorm -> residual -> ReLU per
+sample on cache-resident data, forward and backward, and computes the same function (only the
+order of floating-point operations differs). Weight gradients are deterministic: bit-identical
+between runs and for any thread count (fixed chunks of samples, summed in order).
+
+The extension is compiled on first use (``torch.utils.cpp_extension.load``, cached by torch). If
+that is impossible (no compiler or ninja, any build error) ``load()`` returns None and logs one
+warning, and callers use the PyTorch layer instead. ``SSL_BALL_NO_FUSED=1`` disables it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import platform
+import threading
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch.autograd.function import once_differentiable
+
+log = logging.getLogger(__name__)
+
+_SOURCE = Path(__file__).parent / "csrc" / "separable.cpp"
+_NAME = "ssl_ball_fused"
+_lock = threading.Lock()
+_state: dict[str, ModuleType | None] = {}
+
+
+def load() -> ModuleType | None:
+    """The compiled extension, or None (disabled, or it cannot be built: callers fall back)."""
+    if os.environ.get("SSL_BALL_NO_FUSED", "") not in ("", "0"):
+        return None
+    if "module" in _state:  # fast path: called on every layer call
+        return _state["module"]
+    with _lock:
+        if "module" not in _state:
+            _state["module"] = _build()
+        return _state["module"]
+
+
+def _cpu_tag() -> str:
+    """A short hash of the CPU's instruction-set flags: the build uses -march=native, so a build
+    cache shared between machines (a network home directory) must not hand one CPU's binary to
+    another."""
+    flags = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    flags += line
+                    break
+    except OSError:
+        pass
+    return hashlib.sha1(flags.encode()).hexdigest()[:8]
+
+
+def _build() -> ModuleType | None:
+    try:
+        from torch.utils.cpp_extension import load as cpp_load
+
+        # -march=native: compiled on the machine that runs it. -ffp-contract=off keeps the plain
+        # (non-intrinsic) loops' rounding the same wherever they are inlined (the ReLU mask is
+        # recomputed in backward and must match the forward bit for bit).
+        flags = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
+        return cpp_load(name=f"{_NAME}_{_cpu_tag()}", sources=[str(_SOURCE)], extra_cflags=flags,
+                        extra_ldflags=["-fopenmp"], verbose=False)
+    except Exception as exc:  # noqa: BLE001 - any build failure means "use PyTorch"
+        log.warning("fused separable kernel unavailable, using PyTorch layers: %s", str(exc).strip()[:500])
+        return None
+
+
+def _check(t: torch.Tensor, name: str) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name}: expected a tensor, got {type(t).__name__}")
+    if t.dtype != torch.float32:
+        raise ValueError(f"{name}: expected float32, got {t.dtype}")
+    if t.device.type != "cpu":
+        raise ValueError(f"{name}: expected a CPU tensor, got {t.device}")
+
+
+class _SeparableFunction(torch.autograd.Function):
+    """Autograd wrapper; backward is once-differentiable (double backward raises)."""
+
+    @staticmethod
+    def forward(ctx, x, wd, wp, gamma, beta, groups, eps, residual, act):
+        ext = _state["module"]  # separable_forward checked that it loaded
+        save = any(ctx.needs_input_grad[:5])  # inference: no pre-norm values kept
+        y, z, mean, rstd = ext.forward(x, wd, wp, gamma, beta, groups, eps, residual, act, save)
+        if save:
+            ctx.save_for_backward(x, z, mean, rstd, wd, wp, gamma, beta)
+            ctx.cfg = (groups, residual, act)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        x, z, mean, rstd, wd, wp, gamma, beta = ctx.saved_tensors
+        groups, residual, act = ctx.cfg
+        dy = dy.contiguous(memory_format=torch.channels_last)
+        if dy.dtype != torch.float32:
+            dy = dy.float()
+        need_dx = ctx.needs_input_grad[0]
+        ext = _state["module"]
+        dx, dwd, dwp, dgamma, dbeta = ext.backward(dy, x, z, mean, rstd, wd, wp, gamma, beta, groups, residual, act,
+                                                   need_dx)
+        needs = ctx.needs_input_grad
+        if dwp.shape != wp.shape:  # a 2-D [cout, cin] pointwise weight
+            dwp = dwp.view_as(wp)
+        return (dx if need_dx else None, dwd if needs[1] else None, dwp if needs[2] else None,
+                dgamma if needs[3] else None, dbeta if needs[4] else None, None, None, None, None)
+
+
+def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise_weight: torch.Tensor,
+                      norm_weight: torch.Tensor, norm_bias: torch.Tensor, groups: int, eps: float,
+                      residual: bool, act: bool) -> torch.Tensor:
+    """relu?(GroupNorm(pointwise(depthwise(x))) (+ x)) with the fused kernel, differentiable.
+
+    ``x``: float32 CPU [N, C, H, W] in channels_last memory format (what the detector runs);
+    parameters as in ``SeparableConv``. Raises ValueError for anything else, and RuntimeError if
+    the extension is unavailable (check ``load()`` first to fall back).
+    """
+    for t, name in ((x, "x"), (depthwise_weight, "depthwise_weight"), (pointwise_weight, "pointwise_weight"),
+                    (norm_weight, "norm_weight"), (norm_bias, "norm_bias")):
+        _check(t, name)
+    if x.dim() != 4:
+        raise ValueError(f"x: expected [N, C, H, W], got shape {tuple(x.shape)}")
+    if not x.is_contiguous(memory_format=torch.channels_last):
+        raise ValueError("x: expected channels_last contiguous memory "
+                         "(x.contiguous(memory_format=torch.channels_last))")
+    cin, cout = x.shape[1], pointwise_weight.shape[0]
+    if tuple(depthwise_weight.shape) != (cin, 1, 3, 3):
+        raise ValueError(f"depthwise_weight: expected shape {(cin, 1, 3, 3)}, got {tuple(depthwise_weight.shape)}")
+    if tuple(pointwise_weight.shape) not in ((cout, cin, 1, 1), (cout, cin)):
+        raise ValueError(f"pointwise_weight: expected shape {(cout, cin, 1, 1)}, got {tuple(pointwise_weight.shape)}")
+    if tuple(norm_weight.shape) != (cout,) or tuple(norm_bias.shape) != (cout,):
+        raise ValueError(f"norm_weight / norm_bias: expected shape {(cout,)}")
+    if groups < 1 or cout % groups:
+        raise ValueError(f"groups: {groups} must divide the output channels {cout}")
+    if residual and cin != cout:
+        raise ValueError("residual: needs as many input as output channels")
+    if x.shape[0] == 0 or x.shape[2] == 0 or x.shape[3] == 0:
+        raise ValueError(f"x: empty input of shape {tuple(x.shape)}")
+    if load() is None:
+        raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.models.fused)")
+    return _SeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm_weight, norm_bias, int(groups),
+                                    float(eps), bool(residual), bool(act))
