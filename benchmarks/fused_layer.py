@@ -1,8 +1,10 @@
 """Forward + backward time of one separable layer: PyTorch ``SeparableConv`` vs the fused kernel
-(``pipeline.models.fused``), for every channel combination of the detector.
+(``pipeline.models.fused``), for every channel combination of the detector; and of the pretext
+tasks' whole ``Decoder`` (c = 32 at 4x4 -> out = 3 or 1 channels at 32x32) vs ``fused.decoder_forward``.
 
     python benchmarks/fused_layer.py                    # 2 threads, batches 64 128 256 512
     python benchmarks/fused_layer.py --threads 1 --batches 64 256 --repeats 9
+    python benchmarks/fused_layer.py --only decoder      # just the decoder rows
 
 Each cell: median over ``--repeats`` timed runs of ``--steps`` forward+backward steps, the two
 contestants interleaved run by run so that a noisy shared machine slows both alike. The gradient
@@ -26,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.models import fused  # noqa: E402
 from pipeline.models.detector import ModelConfig, SeparableConv  # noqa: E402
+from pipeline.pretext.common import Decoder  # noqa: E402
 
 # (cin, cout, side, residual, act) as in the detector (residual layers: act on; the last layer
 # of a stage has act off, which is not timed separately: it only drops the ReLU).
@@ -49,6 +52,33 @@ def _step_fused(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor) -> None
     y.backward(dy)
 
 
+def _step_torch_decoder(dec: Decoder, x: torch.Tensor, dy: torch.Tensor) -> None:
+    for p in dec.parameters():
+        p.grad = None
+    x.grad = None
+    dec(x).backward(dy)
+
+
+def _step_fused_decoder(dec: Decoder, x: torch.Tensor, dy: torch.Tensor) -> None:
+    for p in dec.parameters():
+        p.grad = None
+    x.grad = None
+    convs = [m for m in dec.net if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
+    y = fused.decoder_forward(x, [m.weight for m in convs], [m.bias for m in convs])
+    y.backward(dy)
+
+
+def _compare(contestants: dict, repeats: int, steps: int) -> tuple[float, float]:
+    """Medians (torch, fused) in ms, the contestants interleaved run by run."""
+    times: dict[str, list[float]] = {k: [] for k in contestants}
+    for fn in contestants.values():  # warm-up
+        _time(fn, 2)
+    for _ in range(repeats):
+        for name, fn in contestants.items():
+            times[name].append(_time(fn, steps))
+    return statistics.median(times["torch"]), statistics.median(times["fused"])
+
+
 def _time(fn, steps: int) -> float:
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -62,6 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[64, 128, 256, 512])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--only", choices=["all", "layers", "decoder"], default="all")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
@@ -72,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'layer':>22} {'batch':>6} {'torch':>9} {'fused':>9} {'ratio':>7}")
     torch.manual_seed(0)
     ratios = []
-    for cin, cout, side, residual, act in COMBOS:
+    for cin, cout, side, residual, act in COMBOS if args.only in ("all", "layers") else []:
         layer = SeparableConv(ModelConfig(), cin, cout, residual=residual, act=act)
         layer.to(memory_format=torch.channels_last)
         for batch in args.batches:
@@ -81,15 +112,21 @@ def main(argv: list[str] | None = None) -> None:
             dy = torch.randn(batch, cout, side, side).contiguous(memory_format=cl)
             contestants = {"torch": functools.partial(_step_torch, layer, x, dy),
                            "fused": functools.partial(_step_fused, layer, x, dy)}
-            times: dict[str, list[float]] = {k: [] for k in contestants}
-            for fn in contestants.values():  # warm-up
-                _time(fn, 2)
-            for _ in range(args.repeats):
-                for name, fn in contestants.items():
-                    times[name].append(_time(fn, args.steps))
-            t, f = statistics.median(times["torch"]), statistics.median(times["fused"])
+            t, f = _compare(contestants, args.repeats, args.steps)
             ratios.append(t / f)
             name = f"{cin}->{cout} @{side}" + (" res" if residual else "")
+            print(f"{name:>22} {batch:>6} {t:>9.3f} {f:>9.3f} {t / f:>6.2f}x", flush=True)
+    for out in (3, 1) if args.only in ("all", "decoder") else ():
+        dec = Decoder(32, out)  # channels_last parameters, as in the model
+        for batch in args.batches:
+            cl = torch.channels_last
+            x = torch.randn(batch, 32, 4, 4).contiguous(memory_format=cl).requires_grad_()
+            dy = torch.randn(batch, out, 32, 32).contiguous(memory_format=cl)
+            contestants = {"torch": functools.partial(_step_torch_decoder, dec, x, dy),
+                           "fused": functools.partial(_step_fused_decoder, dec, x, dy)}
+            t, f = _compare(contestants, args.repeats, args.steps)
+            ratios.append(t / f)
+            name = f"decoder 32@4->{out}@32"
             print(f"{name:>22} {batch:>6} {t:>9.3f} {f:>9.3f} {t / f:>6.2f}x", flush=True)
     gm = statistics.geometric_mean(ratios)
     print(f"geometric mean ratio {gm:.2f}x (min {min(ratios):.2f}x, max {max(ratios):.2f}x)")

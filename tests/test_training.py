@@ -265,13 +265,16 @@ def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones
     if fused.load() is None:
         pytest.skip("the fused CPU kernel cannot be built here (no C++ compiler or ninja)")
     calls = []
-    real = fused.separable_forward
-    monkeypatch.setattr(fused, "separable_forward", lambda *args: calls.append(1) or real(*args))
+    for name in ("separable_forward", "decoder_forward"):
+        real = getattr(fused, name)
+        monkeypatch.setattr(fused, name, lambda *args, real=real, name=name: calls.append(name) or real(*args))
     config = TrainConfig(epochs=3, batch_size=8, lr=3e-3, warmup_epochs=0, max_batches_per_epoch=3)
     for sub in ("fused", "plain"):
         (tmp_path / sub).mkdir()
     _, with_kernel = run("edge", config, tmp_path / "fused")
-    assert len(calls) == 3 * (3 + 3) * 6  # epochs x (train + val batches) x the SMALL extractor's layers
+    batches = 3 * (3 + 3)  # epochs x (train + validation batches)
+    assert calls.count("separable_forward") == batches * 6  # the SMALL extractor's six layers
+    assert calls.count("decoder_forward") == batches
     calls.clear()
     _, plain = run("edge", TrainConfig(**{**config.__dict__, "fused_kernels": False}), tmp_path / "plain")
     assert not calls

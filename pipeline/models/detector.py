@@ -124,16 +124,22 @@ _FUSED = contextvars.ContextVar("fused_layers", default=False)
 
 @contextlib.contextmanager
 def fused_layers(enabled: bool = True) -> Iterator[bool]:
-    """Inside the block, GroupNorm ``SeparableConv`` layers on CPU float32 channels_last input run
-    through the fused kernel of ``pipeline.models.fused`` (same function and gradients, one pass
-    per layer instead of five or six kernels). Yields whether it is on: False where the kernel
-    cannot be built, and the PyTorch layers run. Double backward (MAML's second order) is not
-    supported by the kernel, so only the training loop turns it on; the default is off."""
+    """Inside the block, GroupNorm ``SeparableConv`` layers and the pretext ``Decoder`` on CPU
+    float32 channels_last input run through the fused kernels of ``pipeline.models.fused`` (same
+    function and gradients, one per-sample pass instead of five or six kernels per layer).
+    Yields whether it is on: False where the kernels cannot be built, and the PyTorch layers run.
+    Double backward (MAML's second order) is not supported by the kernels, so only the training
+    loop turns them on; the default is off."""
     token = _FUSED.set(bool(enabled) and fused.load() is not None)
     try:
         yield _FUSED.get()
     finally:
         _FUSED.reset(token)
+
+
+def fused_layers_active() -> bool:
+    """Whether the enclosing code runs inside ``fused_layers`` with the kernel built."""
+    return _FUSED.get()
 
 
 def _norm(config: ModelConfig, channels: int) -> nn.Module:

@@ -1,11 +1,14 @@
-"""Fused CPU kernel for one separable layer (``pipeline.models.detector.SeparableConv``).
+"""Fused CPU kernels for one separable layer (``pipeline.models.detector.SeparableConv``) and for the
+pretext tasks' decoder (``pipeline.pretext.common.Decoder``).
 
 The PyTorch layer runs four to six kernels over tiny per-sample maps (16x16x32 floats = 32 KB),
 so on the CPU it is dominated by memory passes and per-call overhead. The C++ extension in
 ``csrc/separable.cpp`` runs depthwise 3x3 -> pointwise 1x1 -> GroupNorm -> residual -> ReLU per
 sample on cache-resident data, forward and backward, and computes the same function (only the
-order of floating-point operations differs). Weight gradients are deterministic: bit-identical
-between runs and for any thread count (fixed chunks of samples, summed in order).
+order of floating-point operations differs). ``csrc/decoder.cpp`` runs the whole decoder (three
+stride-2 transposed convs with ReLU, then a 3x3 conv) per sample the same way. Weight gradients
+are deterministic: bit-identical between runs and for any thread count (fixed chunks of samples,
+summed in order).
 
 The extension is compiled on first use (``torch.utils.cpp_extension.load``, cached by torch). If
 that is impossible (no compiler or ninja, any build error) ``load()`` returns None and logs one
@@ -14,11 +17,13 @@ warning, and callers use the PyTorch layer instead. ``SSL_BALL_NO_FUSED=1`` disa
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 import platform
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -27,7 +32,7 @@ from torch.autograd.function import once_differentiable
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).parent / "csrc" / "separable.cpp"
+_SOURCES = [Path(__file__).parent / "csrc" / name for name in ("separable.cpp", "decoder.cpp")]
 _NAME = "ssl_ball_fused"
 _lock = threading.Lock()
 _state: dict[str, ModuleType | None] = {}
@@ -63,17 +68,50 @@ def _cpu_tag() -> str:
 
 def _build() -> ModuleType | None:
     try:
+        from torch.utils.cpp_extension import get_default_build_root
         from torch.utils.cpp_extension import load as cpp_load
 
+        name = f"{_NAME}_{_cpu_tag()}"
+        build_dir = Path(get_default_build_root()) / name
+        build_dir.mkdir(parents=True, exist_ok=True)
         # -march=native: compiled on the machine that runs it. -ffp-contract=off keeps the plain
         # (non-intrinsic) loops' rounding the same wherever they are inlined (the ReLU mask is
         # recomputed in backward and must match the forward bit for bit).
         flags = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
-        return cpp_load(name=f"{_NAME}_{_cpu_tag()}", sources=[str(_SOURCE)], extra_cflags=flags,
-                        extra_ldflags=["-fopenmp"], verbose=False)
+        with _build_lock(build_dir):
+            if not any(build_dir.glob(f"{name}*.so")):
+                log.info("building the fused CPU kernels in %s (once per machine, about a minute)", build_dir)
+            return cpp_load(name=name, sources=[str(s) for s in _SOURCES], extra_cflags=flags,
+                            extra_ldflags=["-fopenmp"], build_directory=str(build_dir), verbose=False)
     except Exception as exc:  # noqa: BLE001 - any build failure means "use PyTorch"
-        log.warning("fused separable kernel unavailable, using PyTorch layers: %s", str(exc).strip()[:500])
+        log.warning("fused kernels unavailable, using PyTorch layers: %s", str(exc).strip()[:500])
         return None
+
+
+@contextlib.contextmanager
+def _build_lock(build_dir: Path) -> Iterator[None]:
+    """Serialise builds with an flock, which the kernel releases when its process dies.
+
+    torch's own build lock is a file whose presence means "someone is building": a build killed
+    with SIGKILL leaves it behind, and every later run would wait for it forever. Inside the
+    flock no other process of ours can be building, so such a file is stale and is removed.
+    Without fcntl (Windows) torch's lock is all there is.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(build_dir / "build.flock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            stale = build_dir / "lock"
+            if stale.exists():
+                log.warning("removing %s, left by an interrupted build", stale)
+                stale.unlink(missing_ok=True)
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _check(t: torch.Tensor, name: str) -> None:
@@ -151,3 +189,70 @@ def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise
         raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.models.fused)")
     return _SeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm_weight, norm_bias, int(groups),
                                     float(eps), bool(residual), bool(act))
+
+
+class _DecoderFunction(torch.autograd.Function):
+    """Autograd wrapper of the fused decoder; backward is once-differentiable (double backward raises)."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2, w3, b3, w4, b4):
+        ext = _state["module"]  # decoder_forward checked that it loaded
+        save = any(ctx.needs_input_grad)  # inference: no activations kept
+        y, a1, a2, a3 = ext.decoder_forward(x, [w1, w2, w3, w4], [b1, b2, b3, b4], save)
+        if save:
+            ctx.save_for_backward(x, a1, a2, a3, w1, w2, w3, w4)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        x, a1, a2, a3, w1, w2, w3, w4 = ctx.saved_tensors
+        dy = dy.contiguous(memory_format=torch.channels_last)
+        if dy.dtype != torch.float32:
+            dy = dy.float()
+        need_dx = ctx.needs_input_grad[0]
+        grads = _state["module"].decoder_backward(dy, x, a1, a2, a3, [w1, w2, w3, w4], need_dx)
+        needs = ctx.needs_input_grad
+        return (grads[0] if need_dx else None, *(g if n else None for g, n in zip(grads[1:], needs[1:])))
+
+
+def decoder_forward(x: torch.Tensor, weights: list[torch.Tensor] | tuple[torch.Tensor, ...],
+                    biases: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """``Decoder.net(x)`` with the fused kernel, differentiable.
+
+    ``x``: float32 CPU [N, c, h, w] in channels_last memory format, c divisible by 4; ``weights``
+    and ``biases``: the four layers' parameters in order (ConvTranspose2d weights [c, c, 4, 4],
+    [c, c/2, 4, 4], [c/2, c/4, 4, 4]; Conv2d weight [out, c/4, 3, 3]; biases [c], [c/2], [c/4],
+    [out]), any memory format. Returns [N, out, 8h, 8w] channels_last. Raises ValueError for
+    anything else, and RuntimeError if the extension is unavailable (check ``load()`` first).
+    """
+    _check(x, "x")
+    if x.dim() != 4:
+        raise ValueError(f"x: expected [N, C, H, W], got shape {tuple(x.shape)}")
+    if not x.is_contiguous(memory_format=torch.channels_last):
+        raise ValueError("x: expected channels_last contiguous memory "
+                         "(x.contiguous(memory_format=torch.channels_last))")
+    if x.shape[0] == 0 or x.shape[2] == 0 or x.shape[3] == 0:
+        raise ValueError(f"x: empty input of shape {tuple(x.shape)}")
+    c = x.shape[1]
+    if c % 4 or c == 0:
+        raise ValueError(f"x: the channel count {c} must be a positive multiple of 4")
+    weights, biases = list(weights), list(biases)
+    if len(weights) != 4 or len(biases) != 4:
+        raise ValueError(f"expected 4 weights and 4 biases, got {len(weights)} and {len(biases)}")
+    for i, t in enumerate(weights):
+        _check(t, f"weights[{i}]")
+    for i, t in enumerate(biases):
+        _check(t, f"biases[{i}]")
+    out = weights[3].shape[0] if weights[3].dim() == 4 else 0
+    shapes = [(c, c, 4, 4), (c, c // 2, 4, 4), (c // 2, c // 4, 4, 4), (out, c // 4, 3, 3)]
+    for i, (t, shape) in enumerate(zip(weights, shapes)):
+        if tuple(t.shape) != shape or out == 0:
+            raise ValueError(f"weights[{i}]: expected shape {shape}, got {tuple(t.shape)}")
+    for i, (t, n) in enumerate(zip(biases, (c, c // 2, c // 4, out))):
+        if tuple(t.shape) != (n,):
+            raise ValueError(f"biases[{i}]: expected shape {(n,)}, got {tuple(t.shape)}")
+    if load() is None:
+        raise RuntimeError("fused decoder kernel unavailable (see the warning logged by pipeline.models.fused)")
+    return _DecoderFunction.apply(x, weights[0], biases[0], weights[1], biases[1], weights[2], biases[2],
+                                  weights[3], biases[3])

@@ -4,6 +4,7 @@ deterministically (bit-identical weight gradients across runs and thread counts)
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import pytest
 import torch
@@ -198,3 +199,19 @@ def test_build_failure_falls_back(monkeypatch, caplog):
     with caplog.at_level(logging.WARNING, logger=fused.__name__):
         assert fused._build() is None
     assert "no compiler" in caplog.text
+
+
+def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(ext):
+    """torch's build lock is a plain file: after a SIGKILL mid-build every later load would wait for
+    it forever. ``load`` removes it under its own flock."""
+    import subprocess
+    import sys
+
+    from torch.utils.cpp_extension import get_default_build_root
+
+    build_dir = Path(get_default_build_root()) / f"{fused._NAME}_{fused._cpu_tag()}"
+    (build_dir / "lock").touch()
+    code = "from pipeline.models import fused; assert fused.load() is not None; print('loaded')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "loaded" in done.stdout, done.stderr[-2000:]
+    assert not (build_dir / "lock").exists()

@@ -763,7 +763,10 @@ std::vector<torch::Tensor> separable_backward(torch::Tensor dy, torch::Tensor x,
   return {dx, gwd, gwp, ggamma, gbeta};
 }
 
+void register_decoder(pybind11::module& m);  // decoder.cpp (same extension)
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &separable_forward, "fused separable layer forward");
   m.def("backward", &separable_backward, "fused separable layer backward");
+  register_decoder(m);
 }
