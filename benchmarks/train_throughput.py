@@ -1,46 +1,41 @@
 """Training throughput (patches/s: batch from resident uint8 data, targets, forward, loss, backward,
 AdamW step) of the full detector (both heads, DetectionTask) and of each pretext model, against
 a plain reference: the same layers as a straightforward ``nn.Sequential`` (float32, NCHW
-contiguous, BatchNorm, default threads, input normalised by a separate op).
+contiguous, the model's own normalisation - GroupNorm unless ``--norm batch`` - default
+threads, input normalised by a separate op, torch's default AdamW).
 
-    python benchmarks/train_throughput.py                     # CPU (+ CUDA when present), ~2-3 min
+    python benchmarks/train_throughput.py                     # CPU (+ CUDA when present), ~3 min
     python benchmarks/train_throughput.py --sizes 256 --steps 5 --models detector
     python benchmarks/train_throughput.py --device cuda --sizes 512 1024 4096
     python benchmarks/train_throughput.py --maml              # only the MAML section (~1 min on CPU)
+    SSL_BALL_NO_FUSED=1 python benchmarks/train_throughput.py --no-maml   # ours without the fused kernels
     python benchmarks/train_throughput.py --device cpu --no-maml --threads 1 --clock cpu --repeats 5
                                                               # steadiest on a shared machine
 
 Both sides run the identical data path (index into the same uint8 tensor, the task's targets and
 loss), so the ratio measures the model's layers, layout and optimizer. Ours is what
 ``pipeline.training.fit`` runs: the task's model (``pipeline.models.detector``: channels_last,
-in-place residual adds, ReLU after the pools) and ``pipeline.training.make_optimizer`` (fused AdamW); the
-reference steps torch's default AdamW (on the CPU a loop of per-tensor ops). Every number is
-the median of ``--repeats`` timed runs of ``--steps`` steps after ``--warmup`` steps,
-alternating ours / reference so that a noisy machine slows both alike. ``--threads`` sets
-torch's threads for both sides; ``--clock cpu`` times the process's CPU time instead of the
-elapsed time.
+in-place residual adds, ReLU after the pools), on the CPU inside ``fused_layers`` (the separable
+layers and the pretext decoder through the fused C++ kernels of ``pipeline.models.fused``), and
+``pipeline.training.make_optimizer`` (fused AdamW). Every number is the median of ``--repeats``
+timed runs of ``--steps`` steps after ``--warmup`` steps, alternating ours / reference so that a
+noisy machine slows both alike. ``--threads`` sets torch's threads for both sides; ``--clock
+cpu`` times the process's CPU time instead of the elapsed time.
 
-Measured on a 2-core CPU shared with other jobs (torch 2.13.0+cpu, load average 4-7). At the
-default 2 threads the timings swung by 2x and more from run to run (an OpenMP thread that waits
-for a core the other jobs hold stalls its partner), so single cells of the default run say
-little; one thread with the CPU-time clock was steady to about 10%. Ratios ours / reference
-from ``--device cpu --no-maml --threads 1 --clock cpu --repeats 5``, before (channels_last,
-torch's default AdamW) and after (in-place residual add, ReLU after the pools, fused AdamW):
+Measured on a 2-core CPU (AMD EPYC, AVX2; torch 2.13.0+cpu, 2 threads, wall clock, a quiet
+machine), ratios ours / reference with GroupNorm on both sides, ``--device cpu --no-maml``:
 
-    batch            64     128     256     512
-    detector      1.68x   1.74x   1.93x   2.04x   ->  2.08x   1.92x   1.98x   2.19x
-    colorization  1.62x   1.68x   1.81x   1.91x   ->  1.66x   1.79x   1.80x   2.04x
-    edge          1.73x   1.73x   1.81x   1.99x   ->  1.74x   1.88x   1.84x   2.23x
-    triplet       1.80x   1.75x   1.90x   2.18x   ->  1.73x   1.88x   1.88x   2.25x
-    geometric mean 1.82x (min 1.62x)              ->  1.92x (min 1.66x)
+    batch                 64     128     256     512
+    detector           2.31x   2.66x   2.60x   3.18x
+    colorization       2.36x   2.19x   2.28x   3.43x
+    edge               2.34x   2.29x   2.35x   3.20x
+    triplet            2.41x   2.54x   2.72x   3.41x
+    geometric mean 2.61x (min 2.19x); ours 2,839-4,882 patches/s
 
-The default run (``--device cpu --no-maml``: 2 threads, wall clock) gave a geometric mean of
-1.76x (cells 1.22-2.70x) before and 1.90x (cells 1.34-2.42x) after, at a load average of 0-2;
-its single cells moved by up to 0.4x between two runs of the same code.
-
-Short of the 2x aimed at for small batches: what is left is torch's own CPU kernels (1x1 convs
-as GEMMs near the core's peak, GroupNorm, depthwise convs, max pool, ReLU backward), which no
-rearrangement of the same maths in PyTorch ops made cheaper (see pipeline.models.detector).
+Without the fused kernels (``SSL_BALL_NO_FUSED=1``, same reference) ours gives RATIO_NOFUSED.
+Until this stop the reference used BatchNorm, which is slower on the CPU than the model's
+GroupNorm and so flattered ours (1.90-2.06x geometric mean then, against 1.3-1.7x with GroupNorm).
+Single cells move by up to about 0.4x between runs of the same code on this shared machine.
 
 The MAML section (part of the default run; ``--maml`` runs it alone) times meta-iterations of
 ``pipeline.maml.meta_train`` itself with the stage's default sizes (4 tasks per meta-batch,

@@ -25,7 +25,13 @@ Speed (``benchmarks/train_throughput.py``; same function and parameters as the p
 only the order of floating-point operations differs):
 
 * Activations run in channels_last memory format (no NCHW <-> NHWC copies between layers): on
-  the CPU the depthwise convs and pools are much faster so.
+  the CPU torch's depthwise convs and pools are much faster so.
+* In training on the CPU (``pipeline.training.fit``, ``train.fused_kernels``) each separable
+  layer and the pretext decoder run through the fused C++ kernels of ``pipeline.models.fused``:
+  one per-sample pass over cache-resident data instead of five or six torch kernels (each a
+  memory pass over the batch, and oneDNN convs cost ~50 us per call before any work). Elsewhere
+  (MAML's second order, which the kernels cannot differentiate twice; inference; ONNX export)
+  the PyTorch layers run.
 * The residual add is in place on the norm's output (whose backward needs its input only) and
   ReLU is in place.
 * The last layer of each stage leaves its ReLU to the stage, which applies it after the max
@@ -34,20 +40,19 @@ only the order of floating-point operations differs):
   way), on a quarter of the elements.
 * ``pipeline.training.make_optimizer`` uses the fused AdamW (one kernel for all tensors).
 
-Measured on a shared 2-core CPU (torch 2.13, one thread, CPU-time clock, batches 64-512, the
-detector and the three pretext models; the table is in the benchmark's docstring): a training
-step runs at 1.66-2.25x (geometric mean 1.92x) the throughput of the same layers as an NCHW
-nn.Sequential with BatchNorm and torch's default AdamW, against 1.62-2.18x (1.82x) with
-channels_last alone: the items after the first gave about 5% per step. Not the 2x aimed at for
-small batches and the decoder models.
+Against the same layers as a plain NCHW nn.Sequential with the same GroupNorm and torch's
+default AdamW (2-core CPU, 2 threads, batches 64-512, the detector and the three pretext
+models; the table is in the benchmark's docstring): 2.19-3.43x (geometric mean 2.61x) with the
+fused kernels, 1.32-1.72x without them (channels_last and the items after it).
 
 Tried and not kept: fusing depthwise and pointwise into one dense 3x3 conv (slower for every
 layer but the 3-channel first one); a depthwise conv with a hand-written backward (input
 gradient as the flipped-kernel conv: ~1%); GroupNorm statistics from per-sample Gram matrices
 fused into the pointwise matmul (slower at 32 channels); a max pool from four strided views
 (backward 2x slower); sub-pixel convs for the decoders' transposed convs, NCHW decoders, a
-padded 8->3 output conv (all slower); the 1x1 conv as ``F.linear`` over the NHWC rows (equal
-at one thread, 2-3% slower at two); glibc malloc thresholds (helped both sides alike).
+padded 8->3 output conv (all slower); the 1x1 conv as ``F.linear`` over the NHWC rows (slower);
+glibc malloc thresholds (helped both sides alike); torch.compile (51 s to compile, then slower
+than eager on this CPU); splitting the batch over threads that each run one core (~15%).
 """
 
 from __future__ import annotations

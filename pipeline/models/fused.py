@@ -66,23 +66,45 @@ def _cpu_tag() -> str:
     return hashlib.sha1(flags.encode()).hexdigest()[:8]
 
 
+# -march=native: compiled on the machine that runs it. -ffp-contract=off keeps the plain
+# (non-intrinsic) loops' rounding the same wherever they are inlined (the ReLU mask is
+# recomputed in backward and must match the forward bit for bit).
+_CFLAGS = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
+
+
+def _build_dir() -> Path:
+    """One build folder per (sources' content, flags, torch, Python, CPU): two copies of the
+    project (a scratch copy a test or a DVC experiment runs in) share one build instead of
+    rebuilding each other's, and a changed source or torch gets a fresh one."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    digest = hashlib.sha1()
+    for part in (torch.__version__, platform.python_version(), *_CFLAGS, *(s.read_bytes() for s in _SOURCES)):
+        digest.update(part if isinstance(part, bytes) else part.encode())
+    return Path(get_default_build_root()) / f"{_NAME}_{_cpu_tag()}_{digest.hexdigest()[:10]}"
+
+
 def _build() -> ModuleType | None:
     try:
-        from torch.utils.cpp_extension import get_default_build_root
         from torch.utils.cpp_extension import load as cpp_load
 
-        name = f"{_NAME}_{_cpu_tag()}"
-        build_dir = Path(get_default_build_root()) / name
+        build_dir = _build_dir()
         build_dir.mkdir(parents=True, exist_ok=True)
-        # -march=native: compiled on the machine that runs it. -ffp-contract=off keeps the plain
-        # (non-intrinsic) loops' rounding the same wherever they are inlined (the ReLU mask is
-        # recomputed in backward and must match the forward bit for bit).
-        flags = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
         with _build_lock(build_dir):
-            if not any(build_dir.glob(f"{name}*.so")):
+            # Compiled from copies inside the build folder: the same build commands wherever the
+            # package lives, so ninja finds the objects up to date.
+            sources = []
+            for source in _SOURCES:
+                copy = build_dir / source.name
+                if not copy.is_file() or copy.read_bytes() != source.read_bytes():
+                    tmp = copy.with_name(f".{copy.name}.{os.getpid()}.tmp")
+                    tmp.write_bytes(source.read_bytes())
+                    os.replace(tmp, copy)
+                sources.append(str(copy))
+            if not any(build_dir.glob(f"{build_dir.name}*.so")):
                 log.info("building the fused CPU kernels in %s (once per machine, about a minute)", build_dir)
-            return cpp_load(name=name, sources=[str(s) for s in _SOURCES], extra_cflags=flags,
-                            extra_ldflags=["-fopenmp"], build_directory=str(build_dir), verbose=False)
+            return cpp_load(name=build_dir.name, sources=sources, extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"],
+                            build_directory=str(build_dir), verbose=False)
     except Exception as exc:  # noqa: BLE001 - any build failure means "use PyTorch"
         log.warning("fused kernels unavailable, using PyTorch layers: %s", str(exc).strip()[:500])
         return None

@@ -4,7 +4,6 @@ deterministically (bit-identical weight gradients across runs and thread counts)
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import pytest
 import torch
@@ -207,9 +206,7 @@ def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(ext):
     import subprocess
     import sys
 
-    from torch.utils.cpp_extension import get_default_build_root
-
-    build_dir = Path(get_default_build_root()) / f"{fused._NAME}_{fused._cpu_tag()}"
+    build_dir = fused._build_dir()
     (build_dir / "lock").touch()
     code = "from pipeline.models import fused; assert fused.load() is not None; print('loaded')"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
