@@ -7,6 +7,7 @@ import logging
 
 import pytest
 import torch
+from determinism import assert_same_across_runs_and_threads
 
 from pipeline.models import fused
 from pipeline.models.detector import ModelConfig, SeparableConv
@@ -142,17 +143,7 @@ def test_bit_identical_across_runs_and_threads(ext):
     layer = _layer(32, 32, True, True)
     x = torch.randn(37, 32, 8, 8).contiguous(memory_format=CL)  # several chunks and a partial one
     dy = torch.randn(37, 32, 8, 8).contiguous(memory_format=CL)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        a, b = _grads(layer, x, dy), _grads(layer, x, dy)
-        torch.set_num_threads(1)
-        c = _grads(layer, x, dy)
-    finally:
-        torch.set_num_threads(threads)
-    for ga, gb, gc in zip(a, b, c):
-        assert torch.equal(ga, gb)
-        assert torch.equal(ga, gc)
+    assert_same_across_runs_and_threads(lambda: _grads(layer, x, dy))
 
 
 def test_double_backward_raises(ext):
@@ -212,3 +203,18 @@ def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(ext):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "loaded" in done.stdout, done.stderr[-2000:]
     assert not (build_dir / "lock").exists()
+
+
+@pytest.mark.parametrize("cin,cout,residual", [(32, 32, True), (3, 8, False), (5, 12, False)])
+def test_nan_propagates_as_in_pytorch(ext, cin, cout, residual):
+    """The training loop's NaN guard relies on a NaN reaching the loss: a ReLU written as
+    max(x, 0) in the wrong operand order would turn it into 0."""
+    layer = _layer(cin, cout, residual, True)
+    x = torch.randn(3, cin, 8, 8)
+    x[1, 0, 4, 4] = float("nan")
+    x = x.contiguous(memory_format=CL)
+    y, _ = _run_fused(layer, x, torch.ones(3, cout, 8, 8).contiguous(memory_format=CL))
+    with torch.no_grad():
+        expected = layer(x)
+    assert torch.isnan(expected[1]).any() and not torch.isnan(expected[0]).any()
+    assert torch.equal(torch.isnan(y), torch.isnan(expected))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from determinism import assert_same_across_runs_and_threads
 
 from pipeline.models import fused
 from pipeline.pretext.common import Decoder
@@ -133,17 +134,12 @@ def test_bit_identical_across_runs_and_threads(ext):
     dec = _decoder(32, 3)
     x = torch.randn(37, 32, 4, 4).contiguous(memory_format=CL)  # several chunks and a partial one
     dy = torch.randn(37, 3, 32, 32).contiguous(memory_format=CL)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        a, b = _run_fused(dec, x, dy), _run_fused(dec, x, dy)
-        torch.set_num_threads(1)
-        c = _run_fused(dec, x, dy)
-    finally:
-        torch.set_num_threads(threads)
-    for ta, tb, tc in zip([a[0], *a[1]], [b[0], *b[1]], [c[0], *c[1]]):
-        assert torch.equal(ta, tb)
-        assert torch.equal(ta, tc)
+
+    def run():
+        y, grads = _run_fused(dec, x, dy)
+        return [y, *grads]
+
+    assert_same_across_runs_and_threads(run)
 
 
 def test_double_backward_raises(ext):
@@ -182,3 +178,17 @@ def test_bad_inputs_raise(ext, bad):
         ws[0] = ws[0].double()
     with pytest.raises(ValueError):
         fused.decoder_forward(x, ws, bs)
+
+
+def test_nan_propagates_as_in_pytorch(ext):
+    """The training loop's NaN guard relies on a NaN reaching the loss (a ReLU as max(x, 0) in the
+    wrong operand order turns it into 0)."""
+    dec = _decoder(32, 3)
+    with torch.no_grad():
+        dec.net[0].weight[0, 0, 1, 1] = float("nan")
+    x = torch.randn(2, 32, 4, 4).contiguous(memory_format=CL)
+    y, _ = _run_fused(dec, x, torch.ones(2, 3, 32, 32).contiguous(memory_format=CL))
+    with torch.no_grad():
+        expected = dec(x)
+    assert torch.isnan(expected).any()
+    assert torch.equal(torch.isnan(y), torch.isnan(expected))

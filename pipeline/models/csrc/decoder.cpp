@@ -92,7 +92,7 @@ void gg_avx(const GG& g, const float* __restrict in, const float* __restrict Wm,
         const int oo = g.out_off[q0 + i] + n0;
         for (int v = 0; v < NV; ++v) {
           __m256 r = _mm256_load_ps(res + (i * NV + v) * 8);
-          if (relu) r = _mm256_max_ps(r, zero);
+          if (relu) r = _mm256_max_ps(zero, r);  // NaN passes through, as in torch.relu
           if (mask) r = _mm256_and_ps(r, _mm256_cmp_ps(_mm256_loadu_ps(mask + oo + 8 * v), zero, _CMP_GT_OQ));
           _mm256_storeu_ps(out + oo + 8 * v, r);
         }
@@ -115,7 +115,7 @@ void gg_scalar(const GG& g, const float* __restrict in, const float* __restrict 
         const float* w = Wm + (int64_t)t * K * N + n;
         for (int k = 0; k < K; ++k) s = std::fma(r[k], w[(int64_t)k * N], s);
       }
-      if (relu) s = s > 0.f ? s : 0.f;
+      if (relu) s = s < 0.f ? 0.f : s;  // NaN passes through, as in torch.relu
       if (mask) s = mask[oo + n] > 0.f ? s : 0.f;
       out[oo + n] = s;
     }

@@ -412,7 +412,7 @@ void normalize_out(const float* __restrict z, const float* __restrict x, const f
     for (int o = 0; o < N; ++o) {
       float v = ypre_scalar(zr[o], scale[o], shift[o]);
       if (residual) v += xr[o];
-      if (act) v = v > 0.f ? v : 0.f;
+      if (act) v = v < 0.f ? 0.f : v;  // NaN passes through, as in torch.relu
       yr[o] = v;
     }
   }
