@@ -23,18 +23,20 @@ noisy machine slows both alike. ``--threads`` sets torch's threads for both side
 cpu`` times the process's CPU time instead of the elapsed time.
 
 Measured on a 2-core CPU (AMD EPYC, AVX2; torch 2.13.0+cpu, 2 threads, wall clock, a quiet
-machine), ratios ours / reference with GroupNorm on both sides, ``--device cpu --no-maml``:
+machine), ratios ours / reference with GroupNorm on both sides, ``--device cpu --no-maml``, two
+runs (first / second):
 
-    batch                 64     128     256     512
-    detector           2.31x   2.66x   2.60x   3.18x
-    colorization       2.36x   2.19x   2.28x   3.43x
-    edge               2.34x   2.29x   2.35x   3.20x
-    triplet            2.41x   2.54x   2.72x   3.41x
-    geometric mean 2.61x (min 2.19x); ours 2,839-4,882 patches/s
+    batch                 64            128            256            512
+    detector      2.31x / 2.48x  2.66x / 2.71x  2.60x / 2.85x  3.18x / 2.99x
+    colorization  2.36x / 2.32x  2.19x / 2.26x  2.28x / 2.15x  3.43x / 2.88x
+    edge          2.34x / 2.44x  2.29x / 2.22x  2.35x / 2.27x  3.20x / 2.95x
+    triplet       2.41x / 2.48x  2.54x / 2.37x  2.72x / 2.28x  3.41x / 3.01x
+    geometric mean 2.61x / 2.52x (min 2.19x / 2.15x); ours 2,839-4,945 patches/s
 
-Without the fused kernels (``SSL_BALL_NO_FUSED=1``, same reference) ours gives RATIO_NOFUSED.
-Until this stop the reference used BatchNorm, which is slower on the CPU than the model's
-GroupNorm and so flattered ours (1.90-2.06x geometric mean then, against 1.3-1.7x with GroupNorm).
+Without the fused kernels (``SSL_BALL_NO_FUSED=1``, same reference, a run between those two)
+ours gives 1.41-1.97x (geometric mean 1.60x). Until December 2026 the reference used BatchNorm,
+which is slower on the CPU than the model's GroupNorm and so flattered ours (1.90-2.06x
+geometric mean then, about 1.6x against GroupNorm).
 Single cells move by up to about 0.4x between runs of the same code on this shared machine.
 
 The MAML section (part of the default run; ``--maml`` runs it alone) times meta-iterations of

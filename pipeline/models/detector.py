@@ -42,8 +42,8 @@ only the order of floating-point operations differs):
 
 Against the same layers as a plain NCHW nn.Sequential with the same GroupNorm and torch's
 default AdamW (2-core CPU, 2 threads, batches 64-512, the detector and the three pretext
-models; the table is in the benchmark's docstring): 2.19-3.43x (geometric mean 2.61x) with the
-fused kernels, 1.32-1.72x without them (channels_last and the items after it).
+models; the table is in the benchmark's docstring): 2.15-3.43x (geometric means 2.61x and
+2.52x in two runs) with the fused kernels, 1.41-1.97x (1.60x) without them.
 
 Tried and not kept: fusing depthwise and pointwise into one dense 3x3 conv (slower for every
 layer but the 3-channel first one); a depthwise conv with a hand-written backward (input
