@@ -12,3 +12,14 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def ext():
+    """The fused CPU kernels (pipeline.models.fused); their tests skip where they cannot be built."""
+    from pipeline.models import fused
+
+    module = fused.load()
+    if module is None:
+        pytest.skip("fused kernels unavailable (no compiler/ninja or the build failed; see the logged warning)")
+    return module

@@ -7,20 +7,12 @@ import logging
 
 import pytest
 import torch
-from determinism import assert_same_across_runs_and_threads
+from fused_checks import assert_close_scaled, assert_matches_reference, assert_same_across_runs_and_threads
 
 from pipeline.models import fused
 from pipeline.models.detector import ModelConfig, SeparableConv
 
 CL = torch.channels_last
-
-
-@pytest.fixture(scope="module")
-def ext():
-    module = fused.load()
-    if module is None:
-        pytest.skip("fused kernel unavailable (no compiler/ninja or the build failed; see the logged warning)")
-    return module
 
 
 def _layer(cin: int, cout: int, residual: bool, act: bool, seed: int = 0) -> SeparableConv:
@@ -53,13 +45,6 @@ def _run_torch(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor, x_grad: 
     return y.detach(), [xx.grad] + [p.grad.clone() for p in _params(layer)]
 
 
-def _close(got: torch.Tensor, ref: torch.Tensor, what: str) -> None:
-    # Only the order of float32 operations differs; the absolute tolerance scales with the
-    # tensor's magnitude (weight gradients are sums over the batch and the pixels).
-    scale = max(1.0, ref.abs().max().item())
-    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5 * scale, msg=lambda m: f"{what}: {m}")
-
-
 # (cin, cout, side, residual, act): every layer of the detector, with and without the ReLU.
 LAYERS = [
     (3, 8, 32, False, True), (3, 8, 32, False, False),
@@ -80,17 +65,8 @@ def test_matches_pytorch(ext, cin, cout, side, residual, act, batch):
     x_grad = cin != 3  # the first layer's input (images) needs no gradient; check that path too
     y_ref, g_ref = _run_torch(layer, x, dy, x_grad)
     y, g = _run_fused(layer, x, dy, x_grad)
-    assert y.is_contiguous(memory_format=CL)
-    _close(y, y_ref, "output")
-    names = ["grad x", "grad depthwise", "grad pointwise", "grad gamma", "grad beta"]
-    for name, a, b in zip(names, g, g_ref):
-        if b is None:
-            assert a is None, name
-            continue
-        assert a.shape == b.shape, name
-        _close(a, b, name)
-    if x_grad:
-        assert g[0].is_contiguous(memory_format=CL)
+    assert_matches_reference(y, g, y_ref, g_ref, ["grad x", "grad depthwise", "grad pointwise", "grad gamma",
+                                                  "grad beta"])
 
 
 def test_first_layer_input_gradient(ext):
@@ -101,7 +77,7 @@ def test_first_layer_input_gradient(ext):
     _, g_ref = _run_torch(layer, x, dy)
     _, g = _run_fused(layer, x, dy)
     for a, b in zip(g, g_ref):
-        _close(a, b, "grad")
+        assert_close_scaled(a, b, "grad")
 
 
 @pytest.mark.parametrize("cin,cout,height,width,residual", [
@@ -114,9 +90,9 @@ def test_other_shapes(ext, cin, cout, height, width, residual):
     dy = torch.randn(6, cout, height, width).contiguous(memory_format=CL)
     y_ref, g_ref = _run_torch(layer, x, dy)
     y, g = _run_fused(layer, x, dy)
-    _close(y, y_ref, "output")
+    assert_close_scaled(y, y_ref, "output")
     for a, b in zip(g, g_ref):
-        _close(a, b, "grad")
+        assert_close_scaled(a, b, "grad")
 
 
 def test_inference_and_reduced_gradient(ext):
@@ -125,12 +101,12 @@ def test_inference_and_reduced_gradient(ext):
     x = torch.randn(4, 32, 8, 8).contiguous(memory_format=CL)
     args = (*_params(layer), layer.norm.num_groups, layer.norm.eps, True, True)
     with torch.no_grad():
-        _close(fused.separable_forward(x, *args), layer(x.clone()), "no-grad output")
+        assert_close_scaled(fused.separable_forward(x, *args), layer(x.clone()), "no-grad output")
     xx = x.clone().requires_grad_()
     fused.separable_forward(xx, *[p.detach() for p in args[:4]], *args[4:]).sum().backward()
     xr = x.clone().requires_grad_()
     layer(xr).sum().backward()
-    _close(xx.grad, xr.grad, "grad x from sum()")
+    assert_close_scaled(xx.grad, xr.grad, "grad x from sum()")
 
 
 def _grads(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor) -> list[torch.Tensor]:

@@ -5,20 +5,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from determinism import assert_same_across_runs_and_threads
+from fused_checks import assert_close_scaled, assert_matches_reference, assert_same_across_runs_and_threads
 
 from pipeline.models import fused
 from pipeline.pretext.common import Decoder
 
 CL = torch.channels_last
-
-
-@pytest.fixture(scope="module")
-def ext():
-    module = fused.load()
-    if module is None:
-        pytest.skip("fused kernel unavailable (no compiler/ninja or the build failed; see the logged warning)")
-    return module
 
 
 def _decoder(c: int, out: int, seed: int = 0) -> Decoder:
@@ -62,29 +54,13 @@ def _run_torch(dec: Decoder, x: torch.Tensor, dy: torch.Tensor, x_grad: bool = T
     return y.detach(), grads
 
 
-def _close(got: torch.Tensor, ref: torch.Tensor, what: str) -> None:
-    # Only the order of float32 operations differs; the absolute tolerance scales with the
-    # tensor's magnitude (weight gradients are sums over the batch and the pixels).
-    scale = max(1.0, ref.abs().max().item())
-    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5 * scale, msg=lambda m: f"{what}: {m}")
-
-
 NAMES = ["grad x"] + [f"grad {k} {i}" for i in range(1, 5) for k in ("weight", "bias")]
 
 
 def _compare(dec: Decoder, x: torch.Tensor, dy: torch.Tensor, x_grad: bool = True) -> None:
     y_ref, g_ref = _run_torch(dec, x, dy, x_grad)
     y, g = _run_fused(dec, x, dy, x_grad)
-    assert y.shape == y_ref.shape and y.is_contiguous(memory_format=CL)
-    _close(y, y_ref, "output")
-    for name, a, b in zip(NAMES, g, g_ref):
-        if b is None:
-            assert a is None, name
-            continue
-        assert a.shape == b.shape, name
-        _close(a, b, name)
-    if x_grad:
-        assert g[0].is_contiguous(memory_format=CL)
+    assert_matches_reference(y, g, y_ref, g_ref, NAMES)
 
 
 @pytest.mark.parametrize("batch", [1, 3, 17])
@@ -115,7 +91,7 @@ def test_no_input_gradient_and_inference(ext):
     _compare(dec, x, dy, x_grad=False)
     ws, bs = _weights(dec)
     with torch.no_grad():
-        _close(fused.decoder_forward(x, ws, bs), dec(x), "no-grad output")
+        assert_close_scaled(fused.decoder_forward(x, ws, bs), dec(x), "no-grad output")
 
 
 def test_reduced_gradient(ext):
@@ -127,7 +103,7 @@ def test_reduced_gradient(ext):
     fused.decoder_forward(xx, [w.detach() for w in ws], [b.detach() for b in bs]).sum().backward()
     xr = x.clone().requires_grad_()
     dec(xr).sum().backward()
-    _close(xx.grad, xr.grad, "grad x from sum()")
+    assert_close_scaled(xx.grad, xr.grad, "grad x from sum()")
 
 
 def test_bit_identical_across_runs_and_threads(ext):
