@@ -15,7 +15,7 @@ def one_thread():
 
 
 @pytest.fixture(scope="session")
-def ext():
+def fused_ext():
     """The fused CPU kernels (pipeline.models.fused); their tests skip where they cannot be built."""
     from pipeline.models import fused
 

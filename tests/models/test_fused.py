@@ -58,7 +58,7 @@ LAYERS = [
 
 @pytest.mark.parametrize("batch", [1, 3, 17])
 @pytest.mark.parametrize("cin,cout,side,residual,act", LAYERS)
-def test_matches_pytorch(ext, cin, cout, side, residual, act, batch):
+def test_matches_pytorch(fused_ext, cin, cout, side, residual, act, batch):
     layer = _layer(cin, cout, residual, act, seed=batch)
     x = torch.randn(batch, cin, side, side).contiguous(memory_format=CL)
     dy = torch.randn(batch, cout, side, side).contiguous(memory_format=CL)
@@ -69,7 +69,7 @@ def test_matches_pytorch(ext, cin, cout, side, residual, act, batch):
                                                   "grad beta"])
 
 
-def test_first_layer_input_gradient(ext):
+def test_first_layer_input_gradient(fused_ext):
     """The 3-channel layer with an input that does need a gradient (generic scalar path)."""
     layer = _layer(3, 8, False, True)
     x = torch.randn(5, 3, 32, 32).contiguous(memory_format=CL)
@@ -84,7 +84,7 @@ def test_first_layer_input_gradient(ext):
     (32, 32, 5, 7, True), (16, 32, 2, 3, False), (8, 16, 1, 1, False), (32, 32, 9, 6, True),
     (5, 12, 6, 4, False),  # channel counts no layer uses: the generic (runtime-size) path
 ])
-def test_other_shapes(ext, cin, cout, height, width, residual):
+def test_other_shapes(fused_ext, cin, cout, height, width, residual):
     layer = _layer(cin, cout, residual, True)
     x = torch.randn(6, cin, height, width).contiguous(memory_format=CL)
     dy = torch.randn(6, cout, height, width).contiguous(memory_format=CL)
@@ -95,7 +95,7 @@ def test_other_shapes(ext, cin, cout, height, width, residual):
         assert_close_scaled(a, b, "grad")
 
 
-def test_inference_and_reduced_gradient(ext):
+def test_inference_and_reduced_gradient(fused_ext):
     """No grad needed: same output (no pre-norm values kept); y.sum() gives a stride-0 grad_output."""
     layer = _layer(32, 32, True, True)
     x = torch.randn(4, 32, 8, 8).contiguous(memory_format=CL)
@@ -115,14 +115,14 @@ def _grads(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor) -> list[torc
     return [y, *grads]
 
 
-def test_bit_identical_across_runs_and_threads(ext):
+def test_bit_identical_across_runs_and_threads(fused_ext):
     layer = _layer(32, 32, True, True)
     x = torch.randn(37, 32, 8, 8).contiguous(memory_format=CL)  # several chunks and a partial one
     dy = torch.randn(37, 32, 8, 8).contiguous(memory_format=CL)
     assert_same_across_runs_and_threads(lambda: _grads(layer, x, dy))
 
 
-def test_double_backward_raises(ext):
+def test_double_backward_raises(fused_ext):
     layer = _layer(16, 32, False, True)
     x = torch.randn(2, 16, 16, 16).contiguous(memory_format=CL).requires_grad_()
     params = [p.detach().clone().requires_grad_() for p in _params(layer)]
@@ -133,7 +133,7 @@ def test_double_backward_raises(ext):
 
 
 @pytest.mark.parametrize("bad", ["float64", "nchw", "shape", "groups"])
-def test_bad_inputs_raise(ext, bad):
+def test_bad_inputs_raise(fused_ext, bad):
     layer = _layer(32, 32, True, True)
     x = torch.randn(2, 32, 8, 8).contiguous(memory_format=CL)
     params = [p.detach() for p in _params(layer)]
@@ -167,7 +167,7 @@ def test_build_failure_falls_back(monkeypatch, caplog):
     assert "no compiler" in caplog.text
 
 
-def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(ext):
+def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(fused_ext):
     """torch's build lock is a plain file: after a SIGKILL mid-build every later load would wait for
     it forever. ``load`` removes it under its own flock."""
     import subprocess
@@ -182,7 +182,7 @@ def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(ext):
 
 
 @pytest.mark.parametrize("cin,cout,residual", [(32, 32, True), (3, 8, False), (5, 12, False)])
-def test_nan_propagates_as_in_pytorch(ext, cin, cout, residual):
+def test_nan_propagates_as_in_pytorch(fused_ext, cin, cout, residual):
     """The training loop's NaN guard relies on a NaN reaching the loss: a ReLU written as
     max(x, 0) in the wrong operand order would turn it into 0."""
     layer = _layer(cin, cout, residual, True)

@@ -65,7 +65,7 @@ def _compare(dec: Decoder, x: torch.Tensor, dy: torch.Tensor, x_grad: bool = Tru
 
 @pytest.mark.parametrize("batch", [1, 3, 17])
 @pytest.mark.parametrize("out", [3, 1])
-def test_matches_pytorch(ext, out, batch):
+def test_matches_pytorch(fused_ext, out, batch):
     dec = _decoder(32, out, seed=batch)
     x = torch.randn(batch, 32, 4, 4).contiguous(memory_format=CL)
     dy = torch.randn(batch, out, 32, 32).contiguous(memory_format=CL)
@@ -77,14 +77,14 @@ def test_matches_pytorch(ext, out, batch):
     (16, 3, 4, 4), (16, 1, 3, 2),                 # c = 16 (c/4 = 4: the scalar paths)
     (20, 2, 2, 3), (8, 5, 2, 2), (64, 4, 2, 2),   # channel counts the model does not use
 ])
-def test_other_shapes(ext, c, out, height, width):
+def test_other_shapes(fused_ext, c, out, height, width):
     dec = _decoder(c, out)
     x = torch.randn(5, c, height, width).contiguous(memory_format=CL)
     dy = torch.randn(5, out, 8 * height, 8 * width).contiguous(memory_format=CL)
     _compare(dec, x, dy)
 
 
-def test_no_input_gradient_and_inference(ext):
+def test_no_input_gradient_and_inference(fused_ext):
     dec = _decoder(32, 3)
     x = torch.randn(4, 32, 4, 4).contiguous(memory_format=CL)
     dy = torch.randn(4, 3, 32, 32).contiguous(memory_format=CL)
@@ -94,7 +94,7 @@ def test_no_input_gradient_and_inference(ext):
         assert_close_scaled(fused.decoder_forward(x, ws, bs), dec(x), "no-grad output")
 
 
-def test_reduced_gradient(ext):
+def test_reduced_gradient(fused_ext):
     """y.sum() gives a stride-0 grad_output (made contiguous by the wrapper)."""
     dec = _decoder(32, 1)
     x = torch.randn(3, 32, 4, 4).contiguous(memory_format=CL)
@@ -106,7 +106,7 @@ def test_reduced_gradient(ext):
     assert_close_scaled(xx.grad, xr.grad, "grad x from sum()")
 
 
-def test_bit_identical_across_runs_and_threads(ext):
+def test_bit_identical_across_runs_and_threads(fused_ext):
     dec = _decoder(32, 3)
     x = torch.randn(37, 32, 4, 4).contiguous(memory_format=CL)  # several chunks and a partial one
     dy = torch.randn(37, 3, 32, 32).contiguous(memory_format=CL)
@@ -118,7 +118,7 @@ def test_bit_identical_across_runs_and_threads(ext):
     assert_same_across_runs_and_threads(run)
 
 
-def test_double_backward_raises(ext):
+def test_double_backward_raises(fused_ext):
     dec = _decoder(32, 3)
     x = torch.randn(2, 32, 4, 4).contiguous(memory_format=CL).requires_grad_()
     ws, bs = _weights(dec)
@@ -130,7 +130,7 @@ def test_double_backward_raises(ext):
 
 @pytest.mark.parametrize("bad", ["float64", "nchw", "3d", "empty", "channels", "weight_shape", "bias_shape",
                                  "count", "weight_dtype"])
-def test_bad_inputs_raise(ext, bad):
+def test_bad_inputs_raise(fused_ext, bad):
     dec = _decoder(32, 3)
     x = torch.randn(2, 32, 4, 4).contiguous(memory_format=CL)
     ws, bs = (list(t.detach() for t in ts) for ts in _weights(dec))
@@ -156,7 +156,7 @@ def test_bad_inputs_raise(ext, bad):
         fused.decoder_forward(x, ws, bs)
 
 
-def test_nan_propagates_as_in_pytorch(ext):
+def test_nan_propagates_as_in_pytorch(fused_ext):
     """The training loop's NaN guard relies on a NaN reaching the loss (a ReLU as max(x, 0) in the
     wrong operand order turns it into 0)."""
     dec = _decoder(32, 3)
