@@ -27,7 +27,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.models import fused  # noqa: E402
-from pipeline.models.detector import ModelConfig, SeparableConv  # noqa: E402
+from pipeline.models.detector import ModelConfig, SeparableConv, fused_layers  # noqa: E402
 from pipeline.pretext.common import Decoder  # noqa: E402
 
 # (cin, cout, side, residual, act) as in the detector (residual layers: act on; the last layer
@@ -36,36 +36,14 @@ COMBOS = [(3, 8, 32, False, True), (8, 16, 32, False, True), (16, 32, 16, False,
           (32, 32, 16, True, True), (32, 32, 8, True, True)]
 
 
-def _step_torch(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor) -> None:
-    for p in layer.parameters():
+def _step(module: torch.nn.Module, x: torch.Tensor, dy: torch.Tensor, fused_on: bool) -> None:
+    """One forward + backward of ``module`` as training runs it: through the fused kernel inside
+    ``fused_layers`` (what ``pipeline.training.fit`` does on the CPU), else the PyTorch layers."""
+    for p in module.parameters():
         p.grad = None
     x.grad = None
-    layer(x).backward(dy)
-
-
-def _step_fused(layer: SeparableConv, x: torch.Tensor, dy: torch.Tensor) -> None:
-    for p in layer.parameters():
-        p.grad = None
-    x.grad = None
-    y = fused.separable_forward(x, layer.depthwise.weight, layer.pointwise.weight, layer.norm.weight,
-                                layer.norm.bias, layer.norm.num_groups, layer.norm.eps, layer.residual, layer.act)
-    y.backward(dy)
-
-
-def _step_torch_decoder(dec: Decoder, x: torch.Tensor, dy: torch.Tensor) -> None:
-    for p in dec.parameters():
-        p.grad = None
-    x.grad = None
-    dec(x).backward(dy)
-
-
-def _step_fused_decoder(dec: Decoder, x: torch.Tensor, dy: torch.Tensor) -> None:
-    for p in dec.parameters():
-        p.grad = None
-    x.grad = None
-    convs = [m for m in dec.net if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
-    y = fused.decoder_forward(x, [m.weight for m in convs], [m.bias for m in convs])
-    y.backward(dy)
+    with fused_layers(fused_on):
+        module(x).backward(dy)
 
 
 def _compare(contestants: dict, repeats: int, steps: int) -> tuple[float, float]:
@@ -110,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
             cl = torch.channels_last
             x = torch.randn(batch, cin, side, side).contiguous(memory_format=cl).requires_grad_(cin != 3)
             dy = torch.randn(batch, cout, side, side).contiguous(memory_format=cl)
-            contestants = {"torch": functools.partial(_step_torch, layer, x, dy),
-                           "fused": functools.partial(_step_fused, layer, x, dy)}
+            contestants = {"torch": functools.partial(_step, layer, x, dy, False),
+                           "fused": functools.partial(_step, layer, x, dy, True)}
             t, f = _compare(contestants, args.repeats, args.steps)
             ratios.append(t / f)
             name = f"{cin}->{cout} @{side}" + (" res" if residual else "")
@@ -122,8 +100,8 @@ def main(argv: list[str] | None = None) -> None:
             cl = torch.channels_last
             x = torch.randn(batch, 32, 4, 4).contiguous(memory_format=cl).requires_grad_()
             dy = torch.randn(batch, out, 32, 32).contiguous(memory_format=cl)
-            contestants = {"torch": functools.partial(_step_torch_decoder, dec, x, dy),
-                           "fused": functools.partial(_step_fused_decoder, dec, x, dy)}
+            contestants = {"torch": functools.partial(_step, dec, x, dy, False),
+                           "fused": functools.partial(_step, dec, x, dy, True)}
             t, f = _compare(contestants, args.repeats, args.steps)
             ratios.append(t / f)
             name = f"decoder 32@4->{out}@32"

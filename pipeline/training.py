@@ -77,7 +77,7 @@ class TrainConfig:
     device: str = "auto"  # auto = CUDA when present, else CPU
     amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
     threads: int = 0  # torch CPU threads; 0 = torch's default
-    fused_kernels: bool = True  # CPU: the separable layers through pipeline.models.fused where it builds
+    fused_kernels: bool = True  # CPU: separable layers and decoder through pipeline.models.fused where it builds
     max_batches_per_epoch: int = 0  # 0 = every batch; caps train and validation batches per epoch
 
     def validate(self) -> list[str]:

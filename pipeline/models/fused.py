@@ -10,7 +10,8 @@ stride-2 transposed convs with ReLU, then a 3x3 conv) per sample the same way. W
 are deterministic: bit-identical between runs and for any thread count (fixed chunks of samples,
 summed in order).
 
-The extension is compiled on first use (``torch.utils.cpp_extension.load``, cached by torch). If
+The extension is compiled on first use (``torch.utils.cpp_extension.load``, into a folder of
+torch's extension cache named by the sources, flags, torch, Python and CPU). If
 that is impossible (no compiler or ninja, any build error) ``load()`` returns None and logs one
 warning, and callers use the PyTorch layer instead. ``SSL_BALL_NO_FUSED=1`` disables it.
 """
@@ -145,6 +146,18 @@ def _check(t: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name}: expected a CPU tensor, got {t.device}")
 
 
+def _check_input(x: torch.Tensor) -> None:
+    """The activations both kernels take: a non-empty float32 CPU [N, C, H, W] in channels_last."""
+    _check(x, "x")
+    if x.dim() != 4:
+        raise ValueError(f"x: expected [N, C, H, W], got shape {tuple(x.shape)}")
+    if not x.is_contiguous(memory_format=torch.channels_last):
+        raise ValueError("x: expected channels_last contiguous memory "
+                         "(x.contiguous(memory_format=torch.channels_last))")
+    if x.shape[0] == 0 or x.shape[2] == 0 or x.shape[3] == 0:
+        raise ValueError(f"x: empty input of shape {tuple(x.shape)}")
+
+
 class _SeparableFunction(torch.autograd.Function):
     """Autograd wrapper; backward is once-differentiable (double backward raises)."""
 
@@ -186,14 +199,10 @@ def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise
     parameters as in ``SeparableConv``. Raises ValueError for anything else, and RuntimeError if
     the extension is unavailable (check ``load()`` first to fall back).
     """
-    for t, name in ((x, "x"), (depthwise_weight, "depthwise_weight"), (pointwise_weight, "pointwise_weight"),
+    _check_input(x)
+    for t, name in ((depthwise_weight, "depthwise_weight"), (pointwise_weight, "pointwise_weight"),
                     (norm_weight, "norm_weight"), (norm_bias, "norm_bias")):
         _check(t, name)
-    if x.dim() != 4:
-        raise ValueError(f"x: expected [N, C, H, W], got shape {tuple(x.shape)}")
-    if not x.is_contiguous(memory_format=torch.channels_last):
-        raise ValueError("x: expected channels_last contiguous memory "
-                         "(x.contiguous(memory_format=torch.channels_last))")
     cin, cout = x.shape[1], pointwise_weight.shape[0]
     if tuple(depthwise_weight.shape) != (cin, 1, 3, 3):
         raise ValueError(f"depthwise_weight: expected shape {(cin, 1, 3, 3)}, got {tuple(depthwise_weight.shape)}")
@@ -205,8 +214,6 @@ def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise
         raise ValueError(f"groups: {groups} must divide the output channels {cout}")
     if residual and cin != cout:
         raise ValueError("residual: needs as many input as output channels")
-    if x.shape[0] == 0 or x.shape[2] == 0 or x.shape[3] == 0:
-        raise ValueError(f"x: empty input of shape {tuple(x.shape)}")
     if load() is None:
         raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.models.fused)")
     return _SeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm_weight, norm_bias, int(groups),
@@ -248,14 +255,7 @@ def decoder_forward(x: torch.Tensor, weights: list[torch.Tensor] | tuple[torch.T
     [out]), any memory format. Returns [N, out, 8h, 8w] channels_last. Raises ValueError for
     anything else, and RuntimeError if the extension is unavailable (check ``load()`` first).
     """
-    _check(x, "x")
-    if x.dim() != 4:
-        raise ValueError(f"x: expected [N, C, H, W], got shape {tuple(x.shape)}")
-    if not x.is_contiguous(memory_format=torch.channels_last):
-        raise ValueError("x: expected channels_last contiguous memory "
-                         "(x.contiguous(memory_format=torch.channels_last))")
-    if x.shape[0] == 0 or x.shape[2] == 0 or x.shape[3] == 0:
-        raise ValueError(f"x: empty input of shape {tuple(x.shape)}")
+    _check_input(x)
     c = x.shape[1]
     if c % 4 or c == 0:
         raise ValueError(f"x: the channel count {c} must be a positive multiple of 4")
