@@ -1,0 +1,372 @@
+"""Where the detector stands on real NAO frames: the pipeline's recipe against a plain reference.
+
+    python benchmarks/real_frames.py [--data ../shared/data/spl-roboeireann] [--folds 5] [--seeds 0 1]
+                                     [-S section.key=value ...] [--no-reference] [--no-detect]
+
+Grouped k-fold over the labelled frames (grouped by sequence, the image name without its trailing
+number: no sequence is in both the training and the test frames of a fold). Per fold and seed,
+in the same run:
+
+* **pipeline**: the recipe of ``params.yaml`` (with ``-S`` overrides, as ``dvc exp run -S``):
+  frames and labels read as ``extract`` / ``import-labels`` read them, training patches cut by
+  the patches stage's code, a val split of whole sequences dealt out by the split stage's
+  ``assign`` (``split.fractions`` train : val), ``finetune``'s code from a random init;
+* **reference**: a plain PyTorch script written independently of the pipeline (its own model of
+  the same architecture with BatchNorm, its own patch sampler and loop: AdamW, one-cycle LR, 30
+  epochs, 4 crops per labelled ball, 8 negatives per frame incl. robots' feet).
+
+Both are scored on the test frames' patches cut with one fixed protocol (``protocol_patches``:
+per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side; per frame
+four random crops away from balls and one at each labelled robot's feet): accuracy, ball F1,
+mean circle IoU, patch AP@0.5 and mAP@0.70:0.95 (``pipeline.metrics.summarize``); and full-frame
+``detect`` on the test frames (the configured proposals, NMS, re-centring): AP@0.5 and
+mAP@0.70:0.95 (``pipeline.detect.frame_ap``). Prints each fold and the mean and spread (sd over
+fold x seed runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import pandas as pd  # noqa: E402
+import torch  # noqa: E402
+import yaml  # noqa: E402
+from torch import nn  # noqa: E402
+
+from pipeline import finetune as finetune_stage  # noqa: E402
+from pipeline import metrics  # noqa: E402
+from pipeline.detect import FrameTruth, TorchScorer, detect_frames, frame_ap, iter_frames  # noqa: E402
+from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
+from pipeline.params import build, load_section  # noqa: E402
+from pipeline.patches import PatchesConfig, cut_frame, frame_balls  # noqa: E402
+from pipeline.proposals import DetectConfig  # noqa: E402
+from pipeline.refine import RefineConfig  # noqa: E402
+from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
+from pipeline.training import PatchData  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
+PATCH = 32
+PATCH_METRICS = ("accuracy", "f1", "iou", "ap50", "map_70_95")
+FRAME_METRICS = ("frame_ap50", "frame_map_70_95")
+
+
+# ------------------------------------------------------------------------------------ data
+def load_set(data: Path, refine: RefineConfig):
+    """(frames {frame id: rgb}, index table, labels table, sequence of each frame id)."""
+    truth = FrameTruth(data / "labels", refine)
+    frames, metas = {}, []
+    for meta, rgb in truth.follow(iter_frames([data / "images"])):
+        frames[meta["frame_id"]] = rgb
+        metas.append(meta)
+    index = pd.DataFrame(metas)
+    labelled = set(truth.labelled_frames(index["frame_id"]))
+    index = index[index["frame_id"].isin(labelled)].reset_index(drop=True)
+    groups = dict(zip(index["frame_id"], group_keys(index, "sequence")))
+    return frames, index, truth.table(), groups
+
+
+def grouped_folds(groups: dict[str, str], k: int, seed: int = 0) -> list[list[str]]:
+    """Frame ids of each of ``k`` test folds: whole sequences, the largest first into the fold
+    with the fewest frames (seeded order among equal sizes)."""
+    by_group: dict[str, list[str]] = {}
+    for frame_id, group in sorted(groups.items()):
+        by_group.setdefault(group, []).append(frame_id)
+    names = sorted(by_group)
+    order = np.random.default_rng(seed).permutation(len(names))
+    names = sorted((names[i] for i in order), key=lambda g: -len(by_group[g]))
+    folds: list[list[str]] = [[] for _ in range(k)]
+    for g in names:
+        min(folds, key=len).extend(by_group[g])
+    return [sorted(f) for f in folds]
+
+
+# ------------------------------------------------------------------------------------ the protocol
+def crop(rgb: np.ndarray, x0: float, y0: float, side: float, size: int = PATCH) -> np.ndarray:
+    """The window resampled to size x size, the frame's edge replicated beyond the border."""
+    h, w = rgb.shape[:2]
+    ix0, iy0 = int(round(x0)), int(round(y0))
+    s = max(2, int(round(side)))
+    pad = [max(0, -iy0), max(0, iy0 + s - h), max(0, -ix0), max(0, ix0 + s - w)]
+    piece = rgb[max(iy0, 0):min(iy0 + s, h), max(ix0, 0):min(ix0 + s, w)]
+    if any(pad):
+        piece = cv2.copyMakeBorder(piece, *pad, cv2.BORDER_REPLICATE)
+    return cv2.resize(piece, (size, size), interpolation=cv2.INTER_AREA if s > size else cv2.INTER_LINEAR)
+
+
+def _covers_ball(x0: float, y0: float, side: float, balls: np.ndarray, limit: float = 0.05) -> bool:
+    for cx, cy, r in balls:
+        ix = min(x0 + side, cx + r) - max(x0, cx - r)
+        iy = min(y0 + side, cy + r) - max(y0, cy - r)
+        if ix > 0 and iy > 0 and ix * iy > limit * 4 * r * r:
+            return True
+    return False
+
+
+def protocol_patches(frames: dict[str, np.ndarray], labels: pd.DataFrame, frame_ids: list[str], seed: int,
+                     crops_per_ball: int = 2, random_negatives: int = 4, feet: bool = True):
+    """(uint8 patches [N, S, S, 3], labels [N], true xyr [N, 3] NaN for no ball) of the frames."""
+    images, label, xyr = [], [], []
+    for frame_id in frame_ids:
+        rgb = frames[frame_id]
+        h, w = rgb.shape[:2]
+        rng = np.random.default_rng([seed, zlib.crc32(frame_id.encode())])
+        mine = labels[labels["frame_id"] == frame_id]
+        b = mine[mine["cls"] == "ball"]
+        balls = np.stack([b["cx"], b["cy"], b["r"]], 1).astype(np.float64).reshape(-1, 3)
+        for cx, cy, r in balls[balls[:, 2] >= 2]:
+            for _ in range(crops_per_ball):
+                side = 2 * r * rng.uniform(1.2, 2.0)
+                x0, y0 = cx - side / 2 + rng.uniform(-0.2, 0.2) * side, cy - side / 2 + rng.uniform(-0.2, 0.2) * side
+                images.append(crop(rgb, x0, y0, side))
+                label.append(1)
+                xyr.append(((cx - x0) / side, (cy - y0) / side, r / side))
+        windows = []
+        if feet:
+            for x1, y1, x2, y2 in mine.loc[mine["cls"] == "robot", ["x1", "y1", "x2", "y2"]].to_numpy(np.float64):
+                bw = x2 - x1
+                side = float(np.clip(bw * rng.uniform(0.3, 0.7), 12, 200))
+                fx = (x1 + x2) / 2 + rng.uniform(-0.3, 0.3) * bw
+                fy = y2 - rng.uniform(0.0, 0.6) * side
+                windows.append((fx - side / 2, fy - side / 2, side))
+        for _ in range(random_negatives):
+            for _try in range(20):
+                r = float(rng.choice(balls[:, 2])) if len(balls) else rng.uniform(4, 30)
+                side = 2 * r * rng.uniform(1.2, 2.0)
+                x0, y0 = rng.uniform(0, w - side / 2), rng.uniform(0, h - side / 2)
+                if not _covers_ball(x0, y0, side, balls):
+                    windows.append((x0, y0, side))
+                    break
+        for x0, y0, side in windows:
+            if not _covers_ball(x0, y0, side, balls):
+                images.append(crop(rgb, x0, y0, side))
+                label.append(0)
+                xyr.append((math.nan,) * 3)
+    return (np.stack(images), np.array(label, np.int64), np.array(xyr, np.float64).reshape(-1, 3))
+
+
+def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_share: float, detect: bool) -> dict:
+    """Patch metrics on the protocol's patches, and full-frame AP of ``detect`` on the test frames."""
+    images, label, true_xyr = patches
+    prob, xyr = [], []
+    for start in range(0, len(images), 512):
+        p, x = scorer(images[start:start + 512])
+        prob.append(p)
+        xyr.append(x)
+    out = metrics.summarize(np.concatenate(prob), np.concatenate(xyr), label, true_xyr)
+    out = {k: out[k] for k in PATCH_METRICS}
+    if detect:
+        result = detect_frames(scorer, ((m, frames[m["frame_id"]]) for m in
+                                        ({"frame_id": f} for f in test_ids)), config, ball_share=ball_share)
+        ap = frame_ap(result.detections, labels[labels["frame_id"].isin(test_ids)], test_ids)
+        out["frame_ap50"], out["frame_map_70_95"] = ap["ap50"], ap["map_70_95"]
+    return out
+
+
+# ------------------------------------------------------------------------------------ the pipeline's recipe
+def _set(params: dict, override: str) -> None:
+    key, _, value = override.partition("=")
+    *path, last = key.split(".")
+    node = params
+    for part in path:
+        node = node.setdefault(part, {})
+    node[last] = yaml.safe_load(value)
+
+
+def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups, seed: int, tmp: Path):
+    """The fine-tuned detector (random init, full labels) trained as ``dvc repro`` trains it."""
+    patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
+    split_config = build(SplitConfig, load_section(params_path, "split"), "split")
+    by_frame = frame_balls(labels)
+    meta = index.set_index("frame_id")
+    rows = []
+    for frame_id in train_ids:
+        m = {**meta.loc[frame_id].to_dict(), "frame_id": frame_id}
+        balls, origins = by_frame.get(frame_id, (np.zeros((0, 7)), []))
+        rng = np.random.default_rng(np.random.SeedSequence([patches_config.seed, *frame_id.encode()]))
+        rows += cut_frame(m, frames[frame_id], balls, origins, patches_config, rng, "refined")
+    table = pd.DataFrame(rows)
+    # Whole sequences to train / val as the split stage deals them (its test share goes to train here:
+    # the fold's test frames are the test set).
+    per = table.assign(group=table["frame_id"].map(groups), condition="unknown")
+    counts = per.groupby("group")["label"].agg(positives="sum", count="size")
+    group_table = pd.DataFrame({"group": counts.index, "condition": "unknown", "positives": counts["positives"],
+                                "negatives": counts["count"] - counts["positives"]}).reset_index(drop=True)
+    fractions = split_config.fractions
+    val_share = fractions["val"] / (fractions["train"] + fractions["val"])
+    split_of = assign(group_table, {"train": 1 - val_share, "val": val_share, "test": 0.0}, split_config.seed)
+    splits = per["group"].map(lambda g: "val" if split_of[g] == "val" else "train").to_numpy()
+    data = PatchData.from_table(table, splits)
+    config, train_config, model_config = finetune_stage.load_config(params_path)
+    config.label_fractions = [1.0]
+    config.inits = [finetune_stage.RANDOM]
+    finetune_stage.finetune(tmp, finetune_stage.RANDOM, seed, tmp / "models", tmp / "curves", config, train_config,
+                            model_config, progress=False, data=data)
+    ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.run_name(finetune_stage.RANDOM, seed, 1.0)}.pt")
+    detector = BallDetector(ckpt.config)
+    load_into_detector(detector, ckpt)
+    return detector, int(data.labels.sum()), len(data)
+
+
+# ------------------------------------------------------------------------------------ the plain reference
+class _Separable(nn.Module):
+    def __init__(self, cin: int, cout: int, residual: bool = False):
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+                                  nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout))
+        self.residual = residual
+
+    def forward(self, x):
+        y = self.body(x)
+        return torch.relu(y + x if self.residual else y)
+
+
+class ReferenceNet(nn.Module):
+    """The paper's detector as a plain script writes it: 12 separable layers, two MLP heads."""
+
+    def __init__(self):
+        super().__init__()
+        self.features = nn.Sequential(
+            _Separable(3, 8), _Separable(8, 16), nn.MaxPool2d(2),
+            _Separable(16, 32), *[_Separable(32, 32, True) for _ in range(3)], nn.MaxPool2d(2),
+            *[_Separable(32, 32, True) for _ in range(6)], nn.MaxPool2d(2), nn.Flatten())
+        self.cls = nn.Sequential(nn.Linear(512, 128), nn.ReLU(), nn.Linear(128, 32), nn.ReLU(), nn.Linear(32, 1))
+        self.reg = nn.Sequential(nn.Linear(512, 512), nn.ReLU(), nn.Linear(512, 128), nn.ReLU(), nn.Linear(128, 3))
+
+    def forward(self, x):
+        f = self.features(x / 127.5 - 1)
+        return self.cls(f)[:, 0], torch.sigmoid(self.reg(f))
+
+
+class ReferenceScorer:
+    patch_size = PATCH
+
+    def __init__(self, net: ReferenceNet):
+        self.net = net.eval()
+
+    def __call__(self, patches: np.ndarray):
+        with torch.inference_mode():
+            logits, xyr = self.net(torch.from_numpy(np.ascontiguousarray(patches)).permute(0, 3, 1, 2).float())
+        return torch.sigmoid(logits).numpy(), xyr.numpy()
+
+
+def reference_recipe(train_ids, frames, labels, seed: int, epochs: int = 30, batch: int = 128):
+    torch.manual_seed(seed)
+    images, label, xyr = protocol_patches(frames, labels, train_ids, seed + 1000, crops_per_ball=4,
+                                          random_negatives=8)
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float()
+    y = torch.from_numpy(label).float()
+    t = torch.from_numpy(np.nan_to_num(xyr)).float()
+    net = ReferenceNet()
+    steps = epochs * math.ceil(len(x) / batch)
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps)
+    gen = torch.Generator().manual_seed(seed)
+    net.train()
+    for _ in range(epochs):
+        for idx in torch.randperm(len(x), generator=gen).split(batch):
+            xb, yb, tb = x[idx], y[idx], t[idx]
+            flip = torch.rand(len(idx), generator=gen) < 0.5
+            xb = torch.where(flip[:, None, None, None], xb.flip(3), xb)
+            tb = torch.where(flip[:, None], torch.stack([1 - tb[:, 0], tb[:, 1], tb[:, 2]], 1), tb)
+            gain = 1 + 0.4 * (torch.rand(len(idx), 1, 1, 1, generator=gen) - 0.5)
+            xb = (xb * gain).clamp(0, 255)
+            logits, pred = net(xb)
+            ball = yb > 0.5
+            loss = nn.functional.binary_cross_entropy_with_logits(logits, yb)
+            if ball.any():
+                loss = loss + nn.functional.l1_loss(pred[ball], tb[ball])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    return net, int(label.sum()), len(label)
+
+
+# ------------------------------------------------------------------------------------ the run
+def summary_table(rows: list[dict]) -> str:
+    table = pd.DataFrame(rows)
+    columns = [c for c in (*PATCH_METRICS, *FRAME_METRICS) if c in table]
+    lines = ["| recipe | runs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for recipe, part in table.groupby("recipe", sort=False):
+        cells = [f"{part[c].mean():.3f} ± {part[c].std(ddof=1) if len(part) > 1 else 0:.3f}" for c in columns]
+        lines.append(f"| {recipe} | {len(part)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="images/ and labels/ (YOLO) of real frames")
+    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
+    parser.add_argument("-S", "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a setting of params.yaml for the pipeline's recipe (repeatable)")
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--only-folds", type=int, nargs="*", help="run these folds (0-based) of --folds only")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")
+    parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = parser.parse_args(argv)
+    if not (args.data / "images").is_dir() or not (args.data / "labels").is_dir():
+        print(f"{args.data}: needs images/ and labels/ (the RoboEireann set lies in ../shared/data)", file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        params_path = Path(tmp) / "params.yaml"
+        params = yaml.safe_load(args.params.read_text())
+        for override in args.set:
+            _set(params, override)
+        params_path.write_text(yaml.safe_dump(params))
+        refine = build(RefineConfig, load_section(params_path, "refine"), "refine")
+        detect_config = build(DetectConfig, load_section(params_path, "detect"), "detect")
+        ball_share = build(PatchesConfig, load_section(params_path, "patches"), "patches").ball_share
+        started = time.perf_counter()
+        frames, index, labels, groups = load_set(args.data, refine)
+        folds = grouped_folds(groups, args.folds)
+        print(f"{len(frames)} frames, {int((labels['cls'] == 'ball').sum())} balls, {len(set(groups.values()))} "
+              f"sequences; {args.folds} grouped folds of {[len(f) for f in folds]} test frames "
+              f"(loaded in {time.perf_counter() - started:.0f} s)")
+        if args.set:
+            print("pipeline recipe with " + ", ".join(args.set))
+        rows = []
+        for k, test_ids in enumerate(folds):
+            if args.only_folds is not None and k not in args.only_folds:
+                continue
+            train_ids = [f for f in index["frame_id"] if f not in set(test_ids)]
+            patches = protocol_patches(frames, labels, test_ids, seed=12345)
+            for seed in args.seeds:
+                recipes = [("pipeline", lambda s=seed, k=k: pipeline_recipe(
+                    params_path, train_ids, frames, index, labels, groups, s, Path(tmp) / f"fold{k}-{s}"))]
+                if not args.no_reference:
+                    recipes.append(("reference", lambda s=seed: reference_recipe(train_ids, frames, labels, s)))
+                for name, train in recipes:
+                    t0 = time.perf_counter()
+                    model, balls, n = train()
+                    seconds = time.perf_counter() - t0
+                    scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
+                    result = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
+                                   not args.no_detect)
+                    rows.append({"recipe": name, "fold": k, "seed": seed, **result})
+                    cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
+                    print(f"fold {k} seed {seed} {name:9s} ({n} train patches, {balls} balls, {seconds:.0f} s): "
+                          f"{cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]", flush=True)
+        print()
+        print(summary_table(rows))
+        print(f"\n{time.perf_counter() - started:.0f} s in all")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
