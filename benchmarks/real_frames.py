@@ -49,7 +49,7 @@ from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, TorchScorer, detect_frames, frame_ap, iter_frames  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
-from pipeline.patches import PatchesConfig, cut_frame, frame_balls  # noqa: E402
+from pipeline.patches import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
 from pipeline.proposals import DetectConfig  # noqa: E402
 from pipeline.refine import RefineConfig  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
@@ -58,7 +58,7 @@ from pipeline.training import PatchData  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 PATCH = 32
-PATCH_METRICS = ("accuracy", "f1", "iou", "ap50", "map_70_95")
+PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 FRAME_METRICS = ("frame_ap50", "frame_map_70_95")
 
 
@@ -188,14 +188,15 @@ def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups,
     """The fine-tuned detector (random init, full labels) trained as ``dvc repro`` trains it."""
     patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     split_config = build(SplitConfig, load_section(params_path, "split"), "split")
-    by_frame = frame_balls(labels)
+    by_frame, robots = frame_balls(labels), frame_robots(labels)
     meta = index.set_index("frame_id")
     rows = []
     for frame_id in train_ids:
         m = {**meta.loc[frame_id].to_dict(), "frame_id": frame_id}
         balls, origins = by_frame.get(frame_id, (np.zeros((0, 7)), []))
         rng = np.random.default_rng(np.random.SeedSequence([patches_config.seed, *frame_id.encode()]))
-        rows += cut_frame(m, frames[frame_id], balls, origins, patches_config, rng, "refined")
+        rows += cut_frame(m, frames[frame_id], balls, origins, patches_config, rng, "refined",
+                          robots.get(frame_id))
     table = pd.DataFrame(rows)
     # Whole sequences to train / val as the split stage deals them (its test share goes to train here:
     # the fold's test frames are the test set).

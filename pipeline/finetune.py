@@ -38,6 +38,7 @@ class FinetuneConfig:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     label_fractions: list[float] = field(default_factory=lambda: [1.0])
     reg_weight: float = 1.0  # weight of the (x, y, r) L1 term against the BCE
+    train_splits: list[str] = field(default_factory=lambda: ["train"])  # [train, val]: a final model on more labels
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
@@ -49,6 +50,9 @@ class FinetuneConfig:
         bad = [f for f in self.label_fractions if not 0 < f <= 1]
         if bad or not self.label_fractions:
             problems.append(f"label_fractions: each must be in (0, 1], got {self.label_fractions}")
+        if not self.train_splits or not set(self.train_splits) <= {"train", "val"} or "train" not in self.train_splits:
+            problems.append(f"train_splits: [train] or [train, val] (the test split stays held out), "
+                            f"got {self.train_splits}")
         if self.reg_weight < 0:
             problems.append(f"reg_weight: must be >= 0, got {self.reg_weight}")
         return problems
@@ -111,7 +115,9 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
     if data.size != model_config.patch_size:
         model_config = ModelConfig(**{**model_config.to_dict(), "patch_size": data.size})
     device = select_device(train_config.device)
-    train, val = data.split("train"), data.split("val").to(device)
+    # With train_splits [train, val] the val split still reports its loss per epoch, but it is no
+    # longer held out: use train.keep last (no choice of epoch on data the model has seen).
+    train, val = data.subset(np.isin(data.splits, config.train_splits)), data.split("val").to(device)
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
             raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
@@ -134,7 +140,8 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
                         heads_state=heads_state, config=detector.config, metrics=best,
                         extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": len(index),
                                "reg_weight": config.reg_weight, "train": asdict(train_config),
-                               "best_epoch": result.best_epoch, "epochs_run": result.epochs_run})
+                               "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
+                               "steps_run": result.steps_run})
         result.state_path.unlink(missing_ok=True)
         runs.append(FinetuneRun(name, fraction, len(index), result.best_epoch, result.best_val_loss,
                                 time.perf_counter() - started))

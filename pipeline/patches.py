@@ -1,10 +1,12 @@
 """Stage ``patches``: ball / no-ball training patches cut from frames and any labels table.
 
-Positives are square crops around each labelled ball, scaled so the ball takes a jittered
-share of the patch and placed off-centre by a jittered offset; the ball's (x, y, r) is stored
-as fractions of the patch side. Negatives mix random locations with hard ones: high-contrast
-blobs (line crossings, the penalty spot, robot feet, posts), the things a ball detector
-confuses with a ball. No negative covers a labelled ball beyond ``max_overlap``.
+Positives are square crops around each labelled ball, ``positives_per_ball`` of them, each
+scaled so the ball takes a jittered share of the patch and placed off-centre by a jittered
+offset; the ball's (x, y, r) is stored as fractions of the patch side. Negatives mix random
+locations with hard ones: the feet of labelled robots first (where balls are played and
+robots' white and black parts look most like one), then high-contrast blobs (line crossings,
+the penalty spot, posts), the things a ball detector confuses with a ball. No negative covers
+a labelled ball beyond ``max_overlap``.
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ class PatchesConfig:
     """``patches`` section of params.yaml."""
 
     size: int = 32  # patch side in pixels (the model's input)
-    ball_share: float = 0.5  # ball diameter / patch side, on average
+    ball_share: float = 0.625  # ball diameter / patch side, on average (side 1.6 diameters)
     share_jitter: float = 0.3  # relative spread of that share (uniform, +-)
     offset_jitter: float = 0.2  # ball centre shift from the patch centre, fraction of the side (+-)
-    negatives_per_frame: int = 4
+    positives_per_ball: int = 4  # jittered windows per labelled ball (labels are scarce, crops are free)
+    negatives_per_frame: int = 8
     hard_fraction: float = 0.5  # share of negatives taken at ball-like blobs
     max_overlap: float = 0.05  # a negative may cover at most this share of a labelled ball's box
     min_ball_radius: float = 2.0  # smaller labelled balls are too small to learn from
@@ -49,6 +52,8 @@ class PatchesConfig:
             problems.append(f"share_jitter: must be in [0, 1), got {self.share_jitter}")
         if not 0 <= self.offset_jitter <= 0.5:
             problems.append(f"offset_jitter: must be in [0, 0.5], got {self.offset_jitter}")
+        if not 1 <= self.positives_per_ball <= 32:
+            problems.append(f"positives_per_ball: must be in 1..32, got {self.positives_per_ball}")
         if self.negatives_per_frame < 0:
             problems.append(f"negatives_per_frame: must be >= 0, got {self.negatives_per_frame}")
         if not 0 <= self.hard_fraction <= 1:
@@ -196,10 +201,30 @@ def frame_balls(labels: pd.DataFrame) -> dict[str, tuple[np.ndarray, list[str]]]
             for frame_id, start, end in zip(ids, [0, *ends[:-1]], ends)}
 
 
+def frame_robots(labels: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Per frame id: its robot boxes (N, 4: x1 y1 x2 y2), in table order."""
+    robots = labels.loc[(labels["cls"] == "robot").to_numpy(bool), ["frame_id", "x1", "y1", "x2", "y2"]]
+    return {str(k): g[["x1", "y1", "x2", "y2"]].to_numpy(np.float64)
+            for k, g in robots.groupby("frame_id", sort=False)}
+
+
+def feet_candidates(robots: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Blobs (N, 3: cx, cy, r) at the feet of robot boxes: the lower part of the box, off its axis
+    by up to 0.3 of its width, radius 0.1-0.25 of its width (a ball beside the robot's size)."""
+    robots = np.asarray(robots, np.float64).reshape(-1, 4)
+    width = robots[:, 2] - robots[:, 0]
+    u = rng.uniform(size=(len(robots), 3))
+    r = np.maximum(width * (0.1 + 0.15 * u[:, 0]), 3.0)
+    cx = (robots[:, 0] + robots[:, 2]) / 2 + (u[:, 1] - 0.5) * 0.6 * width
+    cy = robots[:, 3] - u[:, 2] * 2.5 * r
+    return np.stack([cx, cy, r], 1)
+
+
 def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str], config: PatchesConfig,
-              rng: np.random.Generator, origin: str = "pseudo") -> list[dict]:
+              rng: np.random.Generator, origin: str = "pseudo", robots: np.ndarray | None = None) -> list[dict]:
     """All patches of one frame: positives for its ``balls`` (rows of :data:`BALL_COLUMNS`,
-    with the labels' ``origins``), then negatives, which carry ``origin``."""
+    with the labels' ``origins``), then negatives, which carry ``origin``; hard negatives at
+    the feet of ``robots`` (boxes, N x 4) first."""
     height, width = rgb.shape[:2]
     balls = np.asarray(balls, np.float64).reshape(-1, 7)
     ball_boxes = [(x1, y1, x2, y2, (x2 - x1) * (y2 - y1)) for x1, y1, x2, y2 in balls[:, :4].tolist()]
@@ -217,17 +242,20 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
             cx, cy, r = (x1 + x2) / 2, (y1 + y2) / 2, ((x2 - x1) + (y2 - y1)) / 4
         if r < config.min_ball_radius:
             continue
-        share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
-        side = 2 * r / share
-        dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
-        x0, y0 = ball_window(cx, cy, side, width, height, (dx, dy))
         radii.append(r)
-        rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i}", "label": 1, "kind": "positive",
-                     "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,
-                     "cut_by_border": bool(cx - r < 0 or cy - r < 0 or cx + r > width or cy + r > height),
-                     "window_x": x0, "window_y": y0, "window_size": side, "origin": origins[i],
-                     "pixels": _crop(rgb, x0, y0, side, config.size).tobytes()})
+        for k in range(config.positives_per_ball):
+            share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
+            side = 2 * r / share
+            dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
+            x0, y0 = ball_window(cx, cy, side, width, height, (dx, dy))
+            rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i * config.positives_per_ball + k}",
+                         "label": 1, "kind": "positive", "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,
+                         "cut_by_border": bool(cx - r < 0 or cy - r < 0 or cx + r > width or cy + r > height),
+                         "window_x": x0, "window_y": y0, "window_size": side, "origin": origins[i],
+                         "pixels": _crop(rgb, x0, y0, side, config.size).tobytes()})
     rng.shuffle(candidates)
+    if n_hard and robots is not None and len(robots):
+        candidates = np.concatenate([feet_candidates(robots, rng), candidates])
     made = {"hard": 0, "random": 0}
     want = {"hard": n_hard, "random": config.negatives_per_frame - n_hard}
     for kind in ("hard", "random"):
@@ -282,6 +310,7 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
     labels = store.read_table(labels_path, schema.LABELS)
     check_labels(labels, frames.index, Path(labels_path))
     by_frame = frame_balls(labels)
+    robots = frame_robots(labels)
     no_balls = (np.zeros((0, 7)), [])
     default_origin = labels["origin"].iloc[0] if len(labels) else "pseudo"
     ids = None if frame_origins is None else [f for f in frames.index["frame_id"] if f in frame_origins]
@@ -297,7 +326,8 @@ def cut_patches(frames_dir: Path, labels_path: Path, out: Path, config: PatchesC
                 # depend on which other frames are in the store.
                 seed = np.random.SeedSequence([config.seed, *meta["frame_id"].encode()])
                 balls, origins = by_frame.get(meta["frame_id"], no_balls)
-                rows = cut_frame(meta, rgb, balls, origins, config, np.random.default_rng(seed), origin)
+                rows = cut_frame(meta, rgb, balls, origins, config, np.random.default_rng(seed), origin,
+                                 robots.get(meta["frame_id"]))
                 for row in rows:
                     counts[row["kind"]] = counts.get(row["kind"], 0) + 1
                 if rows:

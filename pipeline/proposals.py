@@ -38,7 +38,7 @@ class DetectConfig:
     """``detect`` section of params.yaml (full-frame detection with the patch model)."""
 
     proposals: str = "classical"  # candidate generator: classical or sliding
-    classical_scales: list[float] = field(default_factory=lambda: [0.75, 1.0, 1.5])  # window side x blob size
+    classical_scales: list[float] = field(default_factory=lambda: [0.8, 1.25, 2.0])  # window side x blob size
     max_candidates: int = 48  # classical windows per frame at most (strongest blobs first)
     sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
     sliding_stride: float = 0.5  # sliding window step / side
@@ -98,7 +98,7 @@ class ClassicalProposals:
 
     name = "classical"
 
-    def __init__(self, scales=(0.75, 1.0, 1.5), max_candidates: int = 48, ball_share: float = 0.5,
+    def __init__(self, scales=(0.8, 1.25, 2.0), max_candidates: int = 48, ball_share: float = 0.625,
                  classical: ClassicalConfig | None = None):
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates

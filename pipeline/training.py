@@ -14,7 +14,8 @@ What the loop guarantees:
   scaler, global RNG states, epoch, best validation loss and its weights, early-stopping
   counter, history); ``resume=True`` continues from it.
 * Early stopping on the validation loss (``early_stopping`` epochs without improvement); the
-  model returned holds the best epoch's weights.
+  model returned holds the best epoch's weights, or the last epoch's (``keep: last``: a small
+  validation set is a noisy judge of which epoch is best).
 * A NaN / inf loss stops training with a PipelineError naming the epoch and batch.
 * Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, seconds, lr), written
   atomically, and the same values through dvclive (``plots/metrics/*.tsv`` + ``metrics.json``).
@@ -56,10 +57,12 @@ log = logging.getLogger(__name__)
 
 SCHEDULES = ("cosine", "constant")
 DEVICES = ("auto", "cpu", "cuda")
+KEEP = ("best", "last")
+BUDGET_EPOCHS = 20  # with train.steps: passes over small data are grouped into about this many epochs
 STATE_FORMAT = "ssl-ball-train-state"
 STATE_VERSION = 1
 # Settings a resumed run may change: they do not change the maths on the CPU.
-_RESUMABLE_CHANGES = ("device", "threads", "early_stopping")
+_RESUMABLE_CHANGES = ("device", "threads", "early_stopping", "keep")
 
 
 @dataclass
@@ -67,12 +70,14 @@ class TrainConfig:
     """``train`` section of params.yaml (a stage may override single values)."""
 
     epochs: int = 10
+    steps: int = 0  # > 0: a budget of optimizer steps instead of epochs (the same for every data size)
     batch_size: int = 256
     lr: float = 3e-3
     weight_decay: float = 1e-4
     schedule: str = "cosine"  # cosine (to 0 after the warmup) or constant
     warmup_epochs: float = 0.5  # linear warmup from 0, in epochs (fractions allowed)
     early_stopping: int = 0  # epochs without a better validation loss before stopping; 0 = off
+    keep: str = "best"  # weights returned: the best validation loss's epoch, or the last epoch's
     seed: int = 0
     device: str = "auto"  # auto = CUDA when present, else CPU
     amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
@@ -93,12 +98,21 @@ class TrainConfig:
             problems.append(f"schedule: must be one of {list(SCHEDULES)}, got {self.schedule!r}")
         if not 0 <= self.warmup_epochs <= self.epochs:
             problems.append(f"warmup_epochs: must be in 0..epochs ({self.epochs}), got {self.warmup_epochs}")
-        for name in ("early_stopping", "threads", "max_batches_per_epoch", "seed"):
+        for name in ("steps", "early_stopping", "threads", "max_batches_per_epoch", "seed"):
             if getattr(self, name) < 0:
                 problems.append(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.keep not in KEEP:
+            problems.append(f"keep: must be one of {list(KEEP)}, got {self.keep!r}")
         if self.device not in DEVICES:
             problems.append(f"device: must be one of {list(DEVICES)}, got {self.device!r}")
         return problems
+
+    def run_epochs(self, steps_per_epoch: int) -> int:
+        """The epochs a run takes: ``epochs``, or with a step budget the whole epochs nearest to
+        ``steps`` optimizer steps (at least one), so a tenth of the data trains as long as all of it."""
+        if not self.steps:
+            return self.epochs
+        return max(1, round(self.steps / max(1, steps_per_epoch)))
 
     def checked(self) -> TrainConfig:
         problems = self.validate()
@@ -236,9 +250,10 @@ _TORCH_VERSION = tuple(int(p) for p in torch.__version__.split("+")[0].split("."
 
 @dataclass
 class FitResult:
-    best_epoch: int  # 1-based; 0 when no epoch ran
-    best_val_loss: float
+    best_epoch: int  # 1-based epoch whose weights the model holds (train.keep: best or last); 0 when none ran
+    best_val_loss: float  # that epoch's validation loss
     epochs_run: int
+    steps_run: int  # optimizer steps of the whole run (resumed epochs included)
     stopped_early: bool
     history: list[dict]
     state_path: Path  # the per-epoch training state (resume from it)
@@ -300,12 +315,13 @@ def _load_state(path: Path) -> dict:
 
 def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
     """Multiplier of ``config.lr`` at optimizer step ``step``: linear warmup, then cosine to 0 or flat."""
-    warmup = config.warmup_epochs * steps_per_epoch
+    epochs = config.run_epochs(steps_per_epoch)
+    warmup = min(config.warmup_epochs, epochs) * steps_per_epoch
     if step < warmup:
         return (step + 1) / warmup
     if config.schedule == "constant":
         return 1.0
-    total = config.epochs * steps_per_epoch
+    total = epochs * steps_per_epoch
     progress = min(1.0, (step - warmup) / max(1.0, total - warmup))
     return 0.5 * (1 + math.cos(math.pi * progress))
 
@@ -447,6 +463,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
     fingerprint = _fingerprint(task, config)
 
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))
+    epochs = config.run_epochs(steps_per_epoch)
     optimizer = make_optimizer(model, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config))
     scaler = torch.amp.GradScaler(device.type, enabled=amp)
@@ -485,10 +502,10 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=config.epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
+            bar = tqdm(total=epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
                        desc=f"train {task.name}", unit="batch", dynamic_ncols=True)
         epoch = start_epoch
-        while epoch < config.epochs and not stopped:
+        while epoch < epochs and not stopped:
             epoch += 1
             started = time.perf_counter()
             model.train()
@@ -550,13 +567,23 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
         live.close()
     if metrics_csv is not None and (not history or not Path(metrics_csv).is_file()):
         write_history_csv(metrics_csv, history)
+    if config.keep == "last" and history:
+        best_epoch, best_val, best_state = history[-1]["epoch"], history[-1]["val_loss"], _cpu_copy(model.state_dict())
     model.load_state_dict(best_state)
-    return FitResult(best_epoch=best_epoch, best_val_loss=best_val, epochs_run=len(history), stopped_early=stopped,
+    return FitResult(best_epoch=best_epoch, best_val_loss=best_val, epochs_run=len(history),
+                     steps_run=len(history) * steps_per_epoch, stopped_early=stopped,
                      history=history, state_path=state_path, best_state=best_state)
 
 
 def _epoch_batches(task: Task, data: PatchData, config: TrainConfig, epoch: int) -> list[np.ndarray]:
-    batches = list(task.batches(data.labels_np, config.batch_size, epoch_rng(config.seed, epoch)))
+    """One epoch's index batches: one pass over the data; with a step budget as many passes as
+    keep the run to about ``BUDGET_EPOCHS`` epochs, so a small label fraction is not validated
+    (and checkpointed) after every few steps."""
+    rng = epoch_rng(config.seed, epoch)
+    batches = list(task.batches(data.labels_np, config.batch_size, rng))
+    if config.steps and batches:
+        for _ in range(math.ceil(config.steps / (BUDGET_EPOCHS * len(batches))) - 1):
+            batches += task.batches(data.labels_np, config.batch_size, rng)
     if config.max_batches_per_epoch:
         batches = batches[:config.max_batches_per_epoch]
     return batches

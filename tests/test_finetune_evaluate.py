@@ -65,6 +65,16 @@ def test_finetune_writes_a_model_and_curve_per_fraction(study):
     assert (root / "curves" / "random-0" / "random-0-1.csv").read_text().startswith("epoch,")
 
 
+def test_train_splits_train_and_val_trains_the_final_model_on_both(study, tmp_path):
+    root, _ = study
+    config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[1.0], train_splits=["train", "val"])
+    [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
+                     progress=False)
+    only_train = load_checkpoint(root / "models" / "random-0" / "random-0-1.pt").extra["train_patches"]
+    assert run.train_patches > only_train
+    assert FinetuneConfig(train_splits=["train", "test"]).validate()[0].startswith("train_splits: [train] or")
+
+
 def test_a_missing_initialisation_names_its_stage(study, tmp_path):
     root, config = study
     with pytest.raises(InputError, match=r"maml\.pt: no checkpoint for initialisation 'maml'"):
@@ -108,8 +118,9 @@ def test_evaluate_command_on_a_labelled_image_folder(study, tmp_path):
         (labels / f"shot_{i}.txt").write_text(f"0 {cx / 320} {cy / 240} {2 * r / 320} {2 * r / 240}\n")
     scores = evaluate_images(root / "models" / "edge-0" / "edge-0-1.pt", images, labels, PatchesConfig(),
                              RefineConfig(), fmt="yolo")
-    assert scores["frames"] == 2 and scores["protocol"]["balls"] == 2
-    assert scores["protocol"]["test_patches"] == 2 + 2 * PatchesConfig().negatives_per_frame
+    config = PatchesConfig()
+    assert scores["frames"] == 2 and scores["protocol"]["balls"] == 2 * config.positives_per_ball
+    assert scores["protocol"]["test_patches"] == 2 * (config.positives_per_ball + config.negatives_per_frame)
     assert 0 <= scores["f1"] <= 1 and "map_70_95" in scores and "per_condition" in scores
     with pytest.raises(InputError, match="holds yolo annotations, not coco"):
         evaluate_images(root / "models" / "edge-0" / "edge-0-1.pt", images, labels, PatchesConfig(), RefineConfig(),

@@ -18,6 +18,7 @@ from pipeline.patches import (
     cut_frame,
     cut_patches,
     frame_balls,
+    frame_robots,
     hard_candidates,
     patch_pixels,
     read_patches,
@@ -40,7 +41,7 @@ def ball_frame(cx: float, cy: float, r: float, size=(480, 640)) -> np.ndarray:
 
 def frame_cut(rgb, labels, config, rng):
     balls, origins = frame_balls(labels).get(META["frame_id"], (np.zeros((0, 7)), []))
-    return cut_frame(META, rgb, balls, origins, config, rng)
+    return cut_frame(META, rgb, balls, origins, config, rng, robots=frame_robots(labels).get(META["frame_id"]))
 
 
 def label_rows(balls, origin="pseudo"):
@@ -53,7 +54,7 @@ def label_rows(balls, origin="pseudo"):
 def test_positive_geometry_matches_the_ball(tmp_path):
     cx, cy, r = 300.0, 200.0, 20.0
     rgb = ball_frame(cx, cy, r)
-    config = PatchesConfig(negatives_per_frame=0)
+    config = PatchesConfig(positives_per_ball=1, negatives_per_frame=0)
     rng = np.random.default_rng(0)
     for _ in range(20):
         [row] = frame_cut(rgb, label_rows([(cx, cy, r)]), config, rng)
@@ -74,19 +75,51 @@ def test_positive_geometry_matches_the_ball(tmp_path):
             assert tuple(patch[corner[1], corner[0]]) == (40, 140, 40)
 
 
+def test_every_ball_gives_positives_per_ball_jittered_windows():
+    balls = [(300.0, 200.0, 20.0), (100.0, 400.0, 10.0)]
+    rgb = ball_frame(*balls[0])
+    rows = frame_cut(rgb, label_rows(balls), PatchesConfig(positives_per_ball=5, negatives_per_frame=0),
+                     np.random.default_rng(4))
+    assert len(rows) == 10 and len({r["patch_id"] for r in rows}) == 10
+    for k, (cx, cy, r) in enumerate(balls):
+        mine = rows[5 * k:5 * k + 5]
+        assert len({(m["window_x"], m["window_y"], m["window_size"]) for m in mine}) == 5
+        for m in mine:  # each window holds its ball where (x, y, r) says
+            side = m["window_size"]
+            assert m["window_x"] + m["x"] * side == pytest.approx(cx) and m["r"] * side == pytest.approx(r)
+
+
+def test_hard_negatives_start_at_robots_feet_and_keep_off_the_ball():
+    rgb = ball_frame(500.0, 300.0, 12.0)
+    labels = label_rows([(500.0, 300.0, 12.0)])
+    robot = {**labels.iloc[0].to_dict(), "cls": "robot", "x1": 100.0, "y1": 100.0, "x2": 180.0, "y2": 400.0,
+             "cx": math.nan, "cy": math.nan, "r": math.nan}
+    labels = pd.concat([labels, pd.DataFrame([robot])], ignore_index=True)
+    config = PatchesConfig(positives_per_ball=1, negatives_per_frame=4, hard_fraction=0.5, max_overlap=0.0)
+    rows = frame_cut(rgb, labels, config, np.random.default_rng(5))
+    hard = [r for r in rows if r["kind"] == "hard"]
+    feet = hard[0]  # one robot: its feet come first, then the blobs
+    centre = (feet["window_x"] + feet["window_size"] / 2, feet["window_y"] + feet["window_size"] / 2)
+    assert 100 - 30 <= centre[0] <= 180 + 30 and 300 <= centre[1] <= 400 + 40
+    assert feet["window_size"] <= 2 * 0.25 * 80 / (config.ball_share * (1 - config.share_jitter)) + 1e-6
+    for r in rows[1:]:
+        x0, y0, s = r["window_x"], r["window_y"], r["window_size"]
+        assert x0 + s <= 488 or x0 >= 512 or y0 + s <= 288 or y0 >= 312
+
+
 def test_ball_cut_by_the_border_is_flagged_and_the_window_stays_inside():
     rgb = ball_frame(5.0, 100.0, 15.0)
-    [row] = frame_cut(rgb, label_rows([(5.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
-                      np.random.default_rng(1))
+    one = PatchesConfig(positives_per_ball=1, negatives_per_frame=0)
+    [row] = frame_cut(rgb, label_rows([(5.0, 100.0, 15.0)]), one, np.random.default_rng(1))
     assert row["cut_by_border"] and row["window_x"] == 0.0
     assert 0 < row["x"] < 0.5
 
 
 def test_ball_centre_outside_the_frame_stays_inside_its_patch():
     rgb = ball_frame(-6.0, 100.0, 15.0)  # a third of the ball visible at the left border
+    one = PatchesConfig(positives_per_ball=1, negatives_per_frame=0)
     for seed in range(20):
-        [row] = frame_cut(rgb, label_rows([(-6.0, 100.0, 15.0)]), PatchesConfig(negatives_per_frame=0),
-                          np.random.default_rng(seed))
+        [row] = frame_cut(rgb, label_rows([(-6.0, 100.0, 15.0)]), one, np.random.default_rng(seed))
         assert row["cut_by_border"] and row["window_x"] < -6.0
         assert 0.05 - 1e-9 <= row["x"] <= 0.95 and 0 < row["y"] < 1
         beyond = int(-row["window_x"] / row["window_size"] * 32) - 1  # patch columns left of the frame
@@ -155,7 +188,9 @@ def test_cut_patches_end_to_end_and_deterministic(tmp_path):
         outs.append((out / "patches.parquet").read_bytes())
     assert outs[0] == outs[1]
     table = read_patches(tmp_path / "patches0")
-    assert result.counts["positive"] == 2 and (table["label"] == 0).sum() == 2 * 4
+    config = PatchesConfig()
+    assert result.counts["positive"] == 2 * config.positives_per_ball
+    assert (table["label"] == 0).sum() == 2 * config.negatives_per_frame
     assert set(table["origin"]) == {"pseudo"} and (tmp_path / "patches0" / "contact_sheet.png").is_file()
 
 
@@ -182,14 +217,17 @@ def test_real_frames_labels_to_patches_every_positive_holds_its_ball(tmp_path):
     extract([root / "images"], tmp_path / "frames", ExtractConfig(), progress=False)
     config = PrelabelConfig(backend="labels", labels_path=str(root / "labels"), score_threshold=0.0)
     prelabel(tmp_path / "frames", tmp_path / "labels.parquet", config, progress=False)
-    cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", tmp_path / "patches", PatchesConfig(), progress=False)
+    config = PatchesConfig()
+    cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", tmp_path / "patches", config, progress=False)
     patches = read_patches(tmp_path / "patches")
     positives = patches[patches["label"] == 1]
-    assert len(positives) == 261  # every labelled ball of the dataset (none smaller than 2 px)
-    assert positives["x"].between(0, 1).all() and positives["y"].between(0, 1).all()
-    # The ball's circle lies inside its window (up to the part cut off by the frame border).
-    inside = positives[~positives["cut_by_border"]]
-    assert ((inside["x"] - inside["r"] >= -0.02) & (inside["x"] + inside["r"] <= 1.02)
-            & (inside["y"] - inside["r"] >= -0.02) & (inside["y"] + inside["r"] <= 1.02)).all()
-    # 4 negatives a frame, but a frame filled by a close ball may have no room left for one.
-    assert 0.98 * 4 * 291 <= (patches["label"] == 0).sum() <= 4 * 291
+    # every labelled ball of the dataset (none smaller than 2 px), positives_per_ball windows each
+    assert len(positives) == 261 * config.positives_per_ball
+    # The ball's centre lies inside its window, and the ball takes the configured share of it.
+    assert positives["x"].between(0.05 - 1e-6, 0.95 + 1e-6).all() and positives["y"].between(0, 1).all()
+    share = 2 * positives["r"]
+    assert share.between(config.ball_share * (1 - config.share_jitter) - 1e-6,
+                         config.ball_share * (1 + config.share_jitter) + 1e-6).all()
+    # negatives_per_frame a frame, but a frame filled by a close ball may have no room left for one.
+    n = config.negatives_per_frame
+    assert 0.98 * n * 291 <= (patches["label"] == 0).sum() <= n * 291

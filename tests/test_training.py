@@ -213,6 +213,20 @@ def test_schedule_warms_up_then_decays():
     assert lr_factor(25, 10, TrainConfig(epochs=4, warmup_epochs=0, schedule="constant")) == 1.0
 
 
+def test_step_budget_trains_every_data_size_as_long(tmp_path):
+    """train.steps: a quarter of the data gets the optimizer steps of all of it, and the cosine
+    reaches its end at the run's last step."""
+    config = TrainConfig(epochs=1, steps=24, batch_size=8, warmup_epochs=0, early_stopping=0)
+    assert config.run_epochs(4) == 6 and config.run_epochs(1) == 24 and config.run_epochs(100) == 1
+    assert TrainConfig(epochs=3).run_epochs(7) == 3
+    runs = {n: run("detector", config, tmp_path / str(n), data=tiny_data(n))[1] for n in (32, 8)}
+    assert {n: r.steps_run for n, r in runs.items()} == {32: 24, 8: 24}
+    # one batch per pass: passes grouped into epochs of 2 steps, not 24 epochs of one
+    assert runs[8].epochs_run == 12 and runs[32].epochs_run == 6
+    assert lr_factor(23, 4, config) < 0.01 < lr_factor(12, 4, config)
+    assert TrainConfig(steps=-1).validate() == ["steps: must be >= 0, got -1"]
+
+
 def test_optimizer_is_fused_adamw_on_the_cpu():
     model = DetectionTask().build(FeatureExtractor(SMALL))
     optimizer = make_optimizer(model, TrainConfig(lr=1e-3, weight_decay=1e-2))
@@ -287,3 +301,12 @@ def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones
     calls.clear()
     model(tiny_data(4).images)
     assert not calls
+
+
+def test_keep_last_returns_the_last_epochs_weights(tmp_path):
+    config = TrainConfig(epochs=3, batch_size=8, early_stopping=0, keep="last")
+    model, result = run("detector", config, tmp_path)
+    state = torch.load(tmp_path / "state.pt", weights_only=True)
+    assert result.best_epoch == 3 and result.best_val_loss == result.history[-1]["val_loss"]
+    assert all(torch.equal(v, state["model"][k]) for k, v in model.state_dict().items())
+    assert TrainConfig(keep="first").validate() == ["keep: must be one of ['best', 'last'], got 'first'"]
