@@ -10,7 +10,8 @@ in the same run:
 * **pipeline**: the recipe of ``params.yaml`` (with ``-S`` overrides, as ``dvc exp run -S``):
   frames and labels read as ``extract`` / ``import-labels`` read them, training patches cut by
   the patches stage's code, a val split of whole sequences dealt out by the split stage's
-  ``assign`` (``split.fractions`` train : val), ``finetune``'s code from a random init;
+  ``assign`` (``split.fractions`` train : val), and the final stage's model (``finetune
+  --final``: random init, trained on ``finetune.final_splits``), the model ``export`` deploys;
 * **reference**: a plain PyTorch script written independently of the pipeline (its own model of
   the same architecture with BatchNorm, its own patch sampler and loop: AdamW, one-cycle LR, 30
   epochs, 4 crops per labelled ball, 8 negatives per frame incl. robots' feet).
@@ -185,7 +186,9 @@ def _set(params: dict, override: str) -> None:
 
 
 def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups, seed: int, tmp: Path):
-    """The fine-tuned detector (random init, full labels) trained as ``dvc repro`` trains it."""
+    """The deployed detector (random init) trained as ``dvc repro`` trains it: the final stage's
+    model, on the patches of every split in ``finetune.final_splits`` (here train and val: the
+    fold's test frames are the test set)."""
     patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     split_config = build(SplitConfig, load_section(params_path, "split"), "split")
     by_frame, robots = frame_balls(labels), frame_robots(labels)
@@ -210,11 +213,9 @@ def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups,
     splits = per["group"].map(lambda g: "val" if split_of[g] == "val" else "train").to_numpy()
     data = PatchData.from_table(table, splits)
     config, train_config, model_config = finetune_stage.load_config(params_path)
-    config.label_fractions = [1.0]
-    config.inits = [finetune_stage.RANDOM]
     finetune_stage.finetune(tmp, finetune_stage.RANDOM, seed, tmp / "models", tmp / "curves", config, train_config,
-                            model_config, progress=False, data=data)
-    ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.run_name(finetune_stage.RANDOM, seed, 1.0)}.pt")
+                            model_config, progress=False, data=data, final=True)
+    ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.FINAL}.pt")
     detector = BallDetector(ckpt.config)
     load_into_detector(detector, ckpt)
     return detector, int(data.labels.sum()), len(data)

@@ -116,11 +116,18 @@ def _pretrain(args: argparse.Namespace) -> None:
 
 
 def _finetune(args: argparse.Namespace) -> None:
-    from pipeline.finetune import finetune, load_config
+    from pipeline.finetune import chosen_run, finetune, load_config
 
     config, train, model = load_config(args.params)
-    runs = finetune(Path(args.splits), args.init, args.seed, Path(args.out), Path(args.curves), config, train, model,
-                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet)
+    if args.final:
+        init, seed = chosen_run(args.final)
+    elif args.init is None or args.seed is None:
+        raise PipelineError("finetune: give --init and --seed, or --final RESULTS")
+    else:
+        init, seed = args.init, args.seed
+    runs = finetune(Path(args.splits), init, seed, Path(args.out), Path(args.curves), config, train, model,
+                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet,
+                    final=bool(args.final))
     for r in runs:
         print(f"finetune {r.name}: {r.train_patches} train patches, best val loss {r.best_val_loss:.4f} at epoch "
               f"{r.best_epoch} ({r.seconds:.0f} s)")
@@ -234,7 +241,8 @@ def _export(args: argparse.Namespace) -> None:
 
     config = stage_config(ExportConfig, args.params, "export", {"opset": args.opset})
     result = export(Path(args.results), Path(args.out), Path(args.card), config,
-                    Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [])
+                    Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [],
+                    model=Path(args.model) if args.model else None)
     print(result.summary())
 
 
@@ -386,13 +394,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("finetune", help="train the ball detector from one initialisation at every label fraction",
                        description="Fine-tune the detector (BCE + x/y/r L1) on the train split from an "
-                                   "initialisation (random, or models/pretext/<init>.pt), early stopping on val; "
-                                   "one model and curve per finetune.label_fractions entry.")
-    p.add_argument("--init", required=True, help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
-    p.add_argument("--seed", required=True, type=int, help="seed of the run (weights, data order, label subsets)")
+                                   "initialisation (random, or models/pretext/<init>.pt) with the budget of "
+                                   "finetune.train; one model and curve per finetune.label_fractions entry. "
+                                   "--final: the deployed model, on finetune.final_splits.")
+    p.add_argument("--init", help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
+    p.add_argument("--seed", type=int, help="seed of the run (weights, data order, label subsets)")
+    p.add_argument("--final", metavar="RESULTS", help="the deployed model: the initialisation and seed evaluate chose "
+                                                      "(metrics/results.json), trained on finetune.final_splits")
     p.add_argument("--splits", required=True, help="folder written by split")
     p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
-    p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt")
+    p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt (final.pt with --final)")
     p.add_argument("--curves", required=True, help="folder for the per-epoch CSVs")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
     p.set_defaults(run=_finetune)
@@ -466,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "checkpoint) to ONNX with a dynamic batch axis, check ONNX Runtime parity, "
                                    "and write the model card.")
     p.add_argument("--results", default="metrics/results.json", help="evaluate's results (default: %(default)s)")
+    p.add_argument("--model", help="export this checkpoint instead of the chosen one: the final model "
+                                   "(finetune --final) of the chosen run")
     p.add_argument("--out", default="models/ball_detector.onnx", help="ONNX file (default: %(default)s)")
     p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")

@@ -58,12 +58,18 @@ def predict(detector: BallDetector, images: torch.Tensor, batch_size: int = 1024
     return torch.cat([o[0].float().cpu() for o in out]), torch.cat([o[1].float().cpu() for o in out])
 
 
+def checkpoint_task(extra: dict | None) -> DetectionTask:
+    """The loss a fine-tuned checkpoint was trained with (its ``extra``; defaults of old ones)."""
+    extra = extra or {}
+    return DetectionTask(reg_weight=extra.get("reg_weight", 1.0), ball_weight=extra.get("ball_weight", 1.0))
+
+
 def patch_metrics(detector: BallDetector, data: PatchData, kinds: np.ndarray,
-                  reg_weight: float = 1.0) -> tuple[dict, dict]:
-    """(metrics of ``data`` incl. the training loss, predictions {prob, xyr}); also per
-    condition and on positives + hard negatives only (``hard_negatives``)."""
+                  task: DetectionTask | None = None) -> tuple[dict, dict]:
+    """(metrics of ``data`` incl. the training loss of ``task``, predictions {prob, xyr}); also
+    per condition and on positives + hard negatives only (``hard_negatives``)."""
     logits, xyr_t = predict(detector, data.images)
-    task = DetectionTask(reg_weight=reg_weight)
+    task = task or DetectionTask()
     loss, _ = task.loss((logits, xyr_t), task.targets(logits, {"label": data.labels.cpu(), "xyr": data.xyr.cpu()}))
     prob, xyr = torch.sigmoid(logits).numpy(), xyr_t.numpy()
     label, true = data.labels_np, data.xyr.cpu().numpy()
@@ -125,7 +131,7 @@ def evaluate(splits_dir: Path, models_dir: Path, runs: list[tuple[str, int, floa
         run = {"run": path.stem, "init": init, "seed": seed, "fraction": fraction, "checkpoint": str(path),
                "best_epoch": extra.get("best_epoch"), "train_patches": extra.get("train_patches")}
         for split, part in parts.items():
-            scores, pred = patch_metrics(detector, part, kinds[split], extra.get("reg_weight", 1.0))
+            scores, pred = patch_metrics(detector, part, kinds[split], checkpoint_task(extra))
             run[split] = scores
             t = part.xyr.cpu().numpy()
             frames.append(pd.DataFrame({
@@ -230,7 +236,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
                     frame_origins=origins)
         table = read_patches(tmp / "patches")
     data = PatchData.from_table(table)
-    scores, _ = patch_metrics(detector, data, table["kind"].to_numpy(), (ckpt.extra or {}).get("reg_weight", 1.0))
+    scores, _ = patch_metrics(detector, data, table["kind"].to_numpy(), checkpoint_task(ckpt.extra))
     kinds = table["kind"].to_numpy()
     return _finite({"model": str(model), "images": str(images), "labels": str(labels),
                     "frames": int(len(imported.frames)), "protocol": _protocol(data, kinds), **scores})

@@ -158,11 +158,13 @@ class ExportResult:
 
 def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Path, config: ExportConfig,
            torchscript_path: str | Path | None = None, seed: int = 0,
-           detect_metrics: list[str | Path] = ()) -> ExportResult:
-    """Export the validation-chosen detector; every output is written atomically, the ONNX file
-    only after it passed the parity check. ``detect_metrics``: full-frame AP files of the detect
-    stages, for the model card."""
+           detect_metrics: list[str | Path] = (), model: str | Path | None = None) -> ExportResult:
+    """Export the validation-chosen detector, or ``model`` (the final model of that choice); every
+    output is written atomically, the ONNX file only after it passed the parity check.
+    ``detect_metrics``: full-frame AP files of the detect stages, for the model card."""
     checkpoint, results = best_checkpoint(results_json)
+    if model is not None:
+        checkpoint = Path(model)
     detector = load_detector(checkpoint)
     best = results["best"]
     data = onnx_bytes(detector, config.opset, {"checkpoint": str(checkpoint), "run": best.get("run", ""),
@@ -208,11 +210,17 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
     protocol = results.get("protocol", {})
     test = run.get("test", {})
     s = cfg.patch_size
+    extra = load_checkpoint(checkpoint).extra or {}
+    final = extra.get("splits", ["train"]) != ["train"]
     lines = [
         "# Ball detector (SPL, NAO camera patches)", "",
         f"Exported from `{checkpoint}` (run `{best.get('run', '?')}`, initialisation `{best.get('init', '?')}`), "
         f"chosen by {best.get('chosen_by', 'validation loss')} (validation loss {_num(best.get('val_loss'), 4)}); "
         "never by test.", "",
+        *([f"This is the final model of that choice: the same initialisation, seed and recipe trained on the "
+           f"{' + '.join(extra['splits'])} splits ({extra.get('train_patches', '?')} patches), so no split is held "
+           "out from it. The metrics below are those of the study's run, trained on the train split only: the "
+           "estimate of how this model does on frames it has not seen.", ""] if final else []),
         f"{count_parameters(detector):,} parameters: a depthwise-separable feature extractor "
         f"(channels {list(cfg.channels)}, {cfg.backbone_layers} residual layers, {cfg.norm} norm) and two heads "
         "(ball / no ball; ball centre and radius).", "",

@@ -12,6 +12,7 @@ the whole val split.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,6 +29,8 @@ from pipeline.pretrain import PretextParams, load_splits
 from pipeline.training import PatchData, TrainConfig, fit, seed_everything, select_device
 
 RANDOM = "random"
+FINAL = "final"
+SPLITS = ("train", "val", "test")
 
 
 @dataclass
@@ -37,8 +40,9 @@ class FinetuneConfig:
     inits: list[str] = field(default_factory=lambda: [RANDOM, "colorization", "edge", "triplet", "maml"])
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     label_fractions: list[float] = field(default_factory=lambda: [1.0])
-    reg_weight: float = 1.0  # weight of the (x, y, r) L1 term against the BCE
-    train_splits: list[str] = field(default_factory=lambda: ["train"])  # [train, val]: a final model on more labels
+    reg_weight: float = 10.0  # weight of the (x, y, r) L1 term against the BCE
+    ball_weight: float = 1.0  # weight of ball patches in the BCE (no-ball patches: 1)
+    final_splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])  # the deployed model learns these
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
@@ -50,11 +54,12 @@ class FinetuneConfig:
         bad = [f for f in self.label_fractions if not 0 < f <= 1]
         if bad or not self.label_fractions:
             problems.append(f"label_fractions: each must be in (0, 1], got {self.label_fractions}")
-        if not self.train_splits or not set(self.train_splits) <= {"train", "val"} or "train" not in self.train_splits:
-            problems.append(f"train_splits: [train] or [train, val] (the test split stays held out), "
-                            f"got {self.train_splits}")
+        if "train" not in self.final_splits or not set(self.final_splits) <= set(SPLITS):
+            problems.append(f"final_splits: the train split and any of val, test; got {self.final_splits}")
         if self.reg_weight < 0:
             problems.append(f"reg_weight: must be >= 0, got {self.reg_weight}")
+        if not self.ball_weight > 0:
+            problems.append(f"ball_weight: must be > 0, got {self.ball_weight}")
         return problems
 
 
@@ -68,6 +73,19 @@ def load_config(params_path: str | Path) -> tuple[FinetuneConfig, TrainConfig, M
     train = build(TrainConfig, {**load_section(params_path, "train"), **finetune.train}, "train")
     pretext = build(PretextParams, load_section(params_path, "pretext"), "pretext")
     return finetune, train, pretext.model_config()
+
+
+def chosen_run(results_json: str | Path) -> tuple[str, int]:
+    """(init, seed) of the model the evaluate stage chose on validation (``results.json``)."""
+    results_json = Path(results_json)
+    try:
+        best = json.loads(results_json.read_text())["best"]
+        init, run = str(best["init"]), str(best["run"])
+        seed = int(run[len(init) + 1:].split("-")[0])
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise InputError(results_json, f"no chosen run (best.init / best.run) in it ({type(exc).__name__}: {exc}); "
+                                       "run the evaluate stage first") from None
+    return init, seed
 
 
 def nested_subsets(labels: np.ndarray, fractions: list[float], seed: int) -> dict[float, np.ndarray]:
@@ -108,25 +126,30 @@ class FinetuneRun:
 
 def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
              train_config: TrainConfig, model_config: ModelConfig, pretext_dir: Path = Path("models/pretext"),
-             resume: bool = False, progress: bool = True, data: PatchData | None = None) -> list[FinetuneRun]:
+             resume: bool = False, progress: bool = True, data: PatchData | None = None,
+             final: bool = False) -> list[FinetuneRun]:
     """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
-    ``curves_dir/<run>.csv`` per fraction (``run_name``)."""
+    ``curves_dir/<run>.csv`` per fraction (``run_name``). ``final``: one model, ``final.pt``,
+    on every patch of ``config.final_splits`` (the deployed model, after the study chose the
+    initialisation and seed)."""
     data = data if data is not None else load_splits(splits_dir)
     if data.size != model_config.patch_size:
         model_config = ModelConfig(**{**model_config.to_dict(), "patch_size": data.size})
     device = select_device(train_config.device)
-    # With train_splits [train, val] the val split still reports its loss per epoch, but it is no
-    # longer held out: use train.keep last (no choice of epoch on data the model has seen).
-    train, val = data.subset(np.isin(data.splits, config.train_splits)), data.split("val").to(device)
+    # The final model learns from final_splits; the val split still reports its loss per epoch but
+    # may no longer be held out (train.keep last: no choice of epoch on data the model has seen).
+    train = data.subset(np.isin(data.splits, config.final_splits)) if final else data.split("train")
+    val = data.split("val").to(device)
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
             raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
-    task = DetectionTask(reg_weight=config.reg_weight)
+    task = DetectionTask(reg_weight=config.reg_weight, ball_weight=config.ball_weight)
     train_config = TrainConfig(**{**asdict(train_config), "seed": seed})
     runs = []
-    for fraction, index in nested_subsets(train.labels_np, config.label_fractions, seed).items():
+    subsets = ({1.0: np.arange(len(train))} if final else nested_subsets(train.labels_np, config.label_fractions, seed))
+    for fraction, index in subsets.items():
         started = time.perf_counter()
-        name = run_name(init, seed, fraction)
+        name = FINAL if final else run_name(init, seed, fraction)
         detector, origin = initial_detector(init, seed, model_config, pretext_dir)
         subset = train.subset(index).to(device)
         # The training state lives beside the output folder, not in it: dvc repro deletes a stage's
@@ -139,7 +162,9 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
         save_checkpoint(Path(out_dir) / f"{name}.pt", kind="detector", extractor_state=extractor_state,
                         heads_state=heads_state, config=detector.config, metrics=best,
                         extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": len(index),
-                               "reg_weight": config.reg_weight, "train": asdict(train_config),
+                               "splits": list(config.final_splits) if final else ["train"],
+                               "reg_weight": config.reg_weight, "ball_weight": config.ball_weight,
+                               "train": asdict(train_config),
                                "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
                                "steps_run": result.steps_run})
         result.state_path.unlink(missing_ok=True)

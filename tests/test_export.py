@@ -150,6 +150,25 @@ def test_other_patch_sizes_export(tmp_path):
     assert _dims(onnx.load(str(r.onnx)).graph.input[0]) == ["N", 3, 24, 24]
 
 
+def test_the_final_model_is_exported_and_its_card_says_what_it_learnt_from(tmp_path):
+    chosen = _checkpoint(tmp_path / "random-0-1.pt", seed=0)
+    final = tmp_path / "final.pt"
+    torch.manual_seed(1)
+    detector = BallDetector(ModelConfig())
+    extractor, heads = split_state(detector)
+    save_checkpoint(final, kind="detector", extractor_state=extractor, heads_state=heads, config=detector.config,
+                    extra={"seed": 0, "splits": ["train", "val", "test"], "train_patches": 140})
+    r = export(_results(tmp_path / "results.json", chosen), tmp_path / "o.onnx", tmp_path / "card.md",
+               ExportConfig(), model=final)
+    session = ort.InferenceSession(str(r.onnx), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(0).uniform(0, 255, (4, 3, 32, 32)).astype(np.float32)
+    with torch.no_grad():
+        expected = torch.sigmoid(detector.eval()(torch.from_numpy(x))[0]).numpy()
+    assert np.allclose(session.run(["ball_prob"], {"patch": x})[0], expected, atol=1e-5)
+    card = (tmp_path / "card.md").read_text()
+    assert "the final model of that choice" in card and "train + val + test splits (140 patches)" in card
+
+
 def test_bad_inputs_name_the_file(tmp_path):
     with pytest.raises(InputError, match=r"nothere\.json: no such results file"):
         best_checkpoint(tmp_path / "nothere.json")

@@ -3,6 +3,7 @@ and the evaluate command on a labelled image folder."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -12,7 +13,7 @@ from synthetic import synthetic_splits
 from pipeline import imaging
 from pipeline.errors import InputError
 from pipeline.evaluate import evaluate, evaluate_images, interval
-from pipeline.finetune import FinetuneConfig, finetune, nested_subsets
+from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subsets
 from pipeline.models import ModelConfig, load_checkpoint
 from pipeline.patches import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
@@ -65,14 +66,25 @@ def test_finetune_writes_a_model_and_curve_per_fraction(study):
     assert (root / "curves" / "random-0" / "random-0-1.csv").read_text().startswith("epoch,")
 
 
-def test_train_splits_train_and_val_trains_the_final_model_on_both(study, tmp_path):
+def test_the_final_model_learns_from_every_final_split(study, tmp_path):
     root, _ = study
-    config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[1.0], train_splits=["train", "val"])
+    config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[0.5, 1.0])
     [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
-                     progress=False)
-    only_train = load_checkpoint(root / "models" / "random-0" / "random-0-1.pt").extra["train_patches"]
-    assert run.train_patches > only_train
-    assert FinetuneConfig(train_splits=["train", "test"]).validate()[0].startswith("train_splits: [train] or")
+                     progress=False, final=True)
+    ckpt = load_checkpoint(tmp_path / "m" / "final.pt")
+    only_train = load_checkpoint(root / "models" / "random-0" / "random-0-1.pt").extra
+    assert run.name == "final" and ckpt.extra["splits"] == ["train", "val", "test"]
+    assert only_train["splits"] == ["train"] and run.train_patches == 96 > only_train["train_patches"]
+    assert FinetuneConfig(final_splits=["val", "test"]).validate()[0].startswith("final_splits: the train split")
+
+
+def test_chosen_run_reads_evaluates_choice(tmp_path):
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"best": {"init": "maml", "run": "maml-2-1", "checkpoint": "x.pt"}}))
+    assert chosen_run(path) == ("maml", 2)
+    path.write_text(json.dumps({"runs": []}))
+    with pytest.raises(InputError, match=r"results\.json: no chosen run"):
+        chosen_run(path)
 
 
 def test_a_missing_initialisation_names_its_stage(study, tmp_path):

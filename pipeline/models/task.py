@@ -62,13 +62,15 @@ class Task:
 
 
 class DetectionTask(Task):
-    """Fine-tuning the detector: BCE on the ball logit plus ``reg_weight`` x L1 on (x, y, r) of the
-    ball patches (no-ball patches have no position to regress)."""
+    """Fine-tuning the detector: BCE on the ball logit (ball patches weighted ``ball_weight``)
+    plus ``reg_weight`` x L1 on (x, y, r) of the ball patches (no-ball patches have no position
+    to regress)."""
 
     name = "detector"
 
-    def __init__(self, reg_weight: float = 1.0):
+    def __init__(self, reg_weight: float = 1.0, ball_weight: float = 1.0):
         self.reg_weight = reg_weight
+        self.ball_weight = ball_weight
 
     def build(self, extractor: FeatureExtractor) -> BallDetector:
         return BallDetector(extractor.config, extractor=extractor)
@@ -80,7 +82,8 @@ class DetectionTask(Task):
 
     def loss(self, outputs, targets):
         logits, xyr = outputs
-        bce = F.binary_cross_entropy_with_logits(logits, targets["label"])
+        weight = None if self.ball_weight == 1 else torch.full_like(logits[:1], self.ball_weight)
+        bce = F.binary_cross_entropy_with_logits(logits, targets["label"], pos_weight=weight)
         ball = targets["ball"]
         # Sum over ball patches / their count: zero (with a graph) for a batch without balls.
         reg = F.l1_loss(xyr[ball], targets["xyr"][ball], reduction="sum") / (3 * ball.sum().clamp(min=1))
