@@ -231,6 +231,7 @@ stages:
       - pretext.model
       - finetune.label_fractions
       - finetune.reg_weight
+      - finetune.ball_weight
       - finetune.train
     outs:
       - models/finetuned/${item.init}-${item.seed}
@@ -261,6 +262,29 @@ stages:
     metrics:
       - metrics/results.json:
           cache: false
+
+  final:
+    desc: The deployed model - the initialisation and seed evaluate chose, fine-tuned on finetune.final_splits
+    cmd: >-
+      python -m pipeline finetune --final metrics/results.json --splits data/splits
+      --pretext models/pretext --out models/final --curves models/final --resume
+    deps:
+      - reports/params/check.json
+      - metrics/results.json
+      - data/splits
+      - models/pretext
+      - pipeline/finetune.py
+      - pipeline/training.py
+      - pipeline/models
+    params:
+      - train
+      - pretext.model
+      - finetune.reg_weight
+      - finetune.ball_weight
+      - finetune.final_splits
+      - finetune.train
+    outs:
+      - models/final
 
   report:
     desc: The study report - the paper's tables beside ours, plots, audit, galleries (reports/index.html)
@@ -351,12 +375,14 @@ stages:
   export:
     desc: The detector chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
     cmd: >-
-      python -m pipeline export --results metrics/results.json --out models/ball_detector.onnx
-      --card models/model_card.md --detect reports/detect/metrics.json reports/detect/real.json
+      python -m pipeline export --results metrics/results.json --model models/final/final.pt
+      --out models/ball_detector.onnx --card models/model_card.md
+      --detect reports/detect/metrics.json reports/detect/real.json
     deps:
       - reports/params/check.json
       - metrics/results.json
       - models/finetuned
+      - models/final
       - reports/detect/metrics.json
       - reports/detect/real.json
       - pipeline/export.py

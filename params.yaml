@@ -34,11 +34,12 @@ prelabel:
 
 patches:
   size: 32               # the model's input side
-  ball_share: 0.5        # ball diameter / patch side, jittered by share_jitter
+  ball_share: 0.625      # ball diameter / patch side, jittered by share_jitter (0.44-0.81: side 1.2-2.3 diameters)
   share_jitter: 0.3
   offset_jitter: 0.2     # ball centre shift from the patch centre (fraction of the side)
-  negatives_per_frame: 4
-  hard_fraction: 0.5     # negatives at ball-like blobs: line crossings, spots, feet, posts
+  positives_per_ball: 4  # jittered windows per labelled ball: labels are scarce, crops are free
+  negatives_per_frame: 8
+  hard_fraction: 0.5     # negatives at robots' feet, then ball-like blobs: line crossings, spots, posts
   max_overlap: 0.05
   min_ball_radius: 2.0
   seed: 0
@@ -74,7 +75,8 @@ pretext:
 
 train:                   # the one training loop (pretext, fine-tuning)
   epochs: 10
-  batch_size: 64         # the demo's ~2,100 train patches: 33 steps an epoch
+  steps: 400             # > 0: a budget of optimizer steps instead of epochs (pretext tasks; fine-tuning sets its own)
+  batch_size: 64         # the demo's ~4,600 train patches: 72 steps an epoch
   lr: 0.002
   weight_decay: 0.0001
   schedule: cosine       # or constant; per step, after warmup
@@ -118,19 +120,24 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt
   seeds: [0, 1, 2]
   label_fractions: [0.1, 1.0]    # nested subsets of the train split (label efficiency)
-  reg_weight: 1.0        # (x, y, r) L1 against the BCE
-  train: {epochs: 8}     # overrides of the train section for fine-tuning (the demo fits its ~10 min budget)
+  reg_weight: 10.0       # (x, y, r) L1 against the BCE: circle IoU and mAP rise with it (benchmarks/real_frames.py)
+  ball_weight: 1.0       # BCE weight of ball patches against no-ball ones
+  final_splits: [train, val, test]   # stage final: the deployed model, the chosen init and seed trained on these
+  # A budget in optimizer steps, the same for every label fraction and initialisation; the last
+  # epoch's weights (a small val split is a noisy judge of the best epoch).
+  # The demo's budget fits its 15 minutes; real frames want more (the README's recipe: 1500).
+  train: {steps: 500, early_stopping: 0, keep: last}
 
 detect:                  # full-frame detection with the patch model
   proposals: classical   # classical (blob + circle evidence on the field) or sliding (dense, slow baseline)
-  classical_scales: [0.75, 1.0, 1.5]   # window side x (2 r / patches.ball_share) around each blob
+  classical_scales: [0.8, 1.25, 2.0]   # window side x (2 r / patches.ball_share) around each blob
   max_candidates: 48     # classical windows per frame (strongest blobs first)
   sliding_scales: [0.05, 0.1, 0.2, 0.4]  # sliding window side / frame height (24..192 px at 480)
   sliding_stride: 0.5    # step / side
   score_threshold: 0.1   # kept in detections.parquet (low: AP integrates over scores)
   draw_threshold: 0.5    # drawn on overlays
   nms_iou: 0.3           # circle IoU; a circle holding another's centre is suppressed too
-  refine_passes: 1       # re-cut each detection's window around its circle at the trained scale; mean of the views
+  refine_passes: 2       # re-cut each detection's window around its circle at the trained scale; mean of the views
   batch_size: 64
   every_nth: 1           # logs / videos: every Nth upper frame (extract's rule; 20 = the frames store's ids)
   # Real labelled frames (images + any annotation export) that stage detect-real scores the chosen

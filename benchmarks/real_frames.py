@@ -7,7 +7,8 @@ Grouped k-fold over the labelled frames (grouped by sequence, the image name wit
 number: no sequence is in both the training and the test frames of a fold). Per fold and seed,
 in the same run:
 
-* **pipeline**: the recipe of ``params.yaml`` (with ``-S`` overrides, as ``dvc exp run -S``):
+* **pipeline**: the README's recipe for real images (``params.yaml`` with ``REAL_RECIPE``, then
+  any ``-S`` overrides, as ``dvc exp run -S``):
   frames and labels read as ``extract`` / ``import-labels`` read them, training patches cut by
   the patches stage's code, a val split of whole sequences dealt out by the split stage's
   ``assign`` (``split.fractions`` train : val), and the final stage's model (``finetune
@@ -59,6 +60,8 @@ from pipeline.training import PatchData  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 PATCH = 32
+# What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
+REAL_RECIPE = ("finetune.train.steps=1500",)
 PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 FRAME_METRICS = ("frame_ap50", "frame_map_70_95")
 
@@ -328,7 +331,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         params_path = Path(tmp) / "params.yaml"
         params = yaml.safe_load(args.params.read_text())
-        for override in args.set:
+        for override in (*REAL_RECIPE, *args.set):
             _set(params, override)
         params_path.write_text(yaml.safe_dump(params))
         refine = build(RefineConfig, load_section(params_path, "refine"), "refine")
@@ -340,8 +343,7 @@ def main(argv=None) -> int:
         print(f"{len(frames)} frames, {int((labels['cls'] == 'ball').sum())} balls, {len(set(groups.values()))} "
               f"sequences; {args.folds} grouped folds of {[len(f) for f in folds]} test frames "
               f"(loaded in {time.perf_counter() - started:.0f} s)")
-        if args.set:
-            print("pipeline recipe with " + ", ".join(args.set))
+        print("pipeline recipe: params.yaml with " + ", ".join((*REAL_RECIPE, *args.set)))
         rows = []
         for k, test_ids in enumerate(folds):
             if args.only_folds is not None and k not in args.only_folds:

@@ -45,7 +45,7 @@ class DetectConfig:
     score_threshold: float = 0.1  # detections kept in the table (low: AP integrates over scores)
     draw_threshold: float = 0.5  # detections drawn on overlays
     nms_iou: float = 0.3  # circle IoU above which the weaker of two detections is dropped
-    refine_passes: int = 1  # detections re-cut around their circle at the trained scale; mean of the views
+    refine_passes: int = 2  # detections re-cut around their circle at the trained scale; mean of the views
     batch_size: int = 64  # patches per model call
     every_nth: int = 1  # logs / videos: every Nth upper image (and the lower after it), as extract does
     # The labelled real frames stage detect-real scores the chosen model on (skipped when absent).

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import yaml
 from project import make_project, set_params
 
 from pipeline import schema
@@ -88,13 +89,17 @@ SHARED = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/spl-roboeireann (real NAO frames) is not here")
 def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
     # The README's recipe for a folder of images with YOLO labels as the refined set.
+    # Then MAML on it: its tasks are colour clusters, and the recipe's empty holdout holds none out.
     set_params(project, dict(simulate={"logs": 1, "frames_per_log": 20, "environments": ["indoor"]},
                              extract={"input": str(SHARED / "images")}, refine={"refined": str(SHARED / "labels")},
-                             split={"group_by": "sequence"}))
-    run(["dvc", "repro", "split"], project)
+                             split={"group_by": "sequence"}, maml={"holdout": [], "meta_iterations": 2}))
+    run(["dvc", "repro", "maml"], project)
     manifest = pd.read_csv(project / "data" / "splits" / "manifest.csv")
     assert manifest["frame_id"].nunique() == 291
-    assert (manifest["label"] == 1).sum() == 261  # every labelled ball of the dataset
+    per_ball = yaml.safe_load((project / "params.yaml").read_text())["patches"]["positives_per_ball"]
+    assert (manifest["label"] == 1).sum() == 261 * per_ball  # every labelled ball of the dataset
+    maml = json.loads((project / "reports" / "maml" / "summary.json").read_text())
+    assert maml["condition_source"] == "kmeans" and {t["role"] for t in maml["tasks"]} == {"meta-train"}
     assert (manifest.groupby("group")["split"].nunique() == 1).all()
     summary = json.loads((project / "reports" / "split" / "summary.json").read_text())
     assert all(s["positives"] > 0 and s["groups"] >= 3 for s in summary["splits"].values())
