@@ -37,7 +37,7 @@ class PatchesConfig:
     offset_jitter: float = 0.2  # ball centre shift from the patch centre, fraction of the side (+-)
     positives_per_ball: int = 4  # jittered windows per labelled ball (labels are scarce, crops are free)
     negatives_per_frame: int = 8
-    hard_fraction: float = 0.5  # share of negatives taken at ball-like blobs
+    hard_fraction: float = 0.5  # share of negatives taken at robots' feet and ball-like blobs
     max_overlap: float = 0.05  # a negative may cover at most this share of a labelled ball's box
     min_ball_radius: float = 2.0  # smaller labelled balls are too small to learn from
     seed: int = 0
