@@ -227,12 +227,12 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         "## Training data", "",
         f"- fine-tuned on {run.get('train_patches', '?')} training patches ({s}x{s}) of the split stage's "
         "train split (`data/splits`; on `dvc repro`'s default data, the demo's simulated NAO logs in four "
-        "conditions), cut around the refined labels, with random and hard (ball-like blob) negatives; "
+        "conditions), cut around the refined labels, with random and hard (robots' feet, ball-like blobs) negatives; "
         "train / val / test keep whole groups (logs, image sequences) apart",
         f"- best epoch {run.get('best_epoch', '?')}; label fraction {run.get('fraction', '?')}",
-        f"- test set: {protocol.get('test_patches', '?')} patches, {protocol.get('balls', '?')} balls, "
+        f"- test set: {protocol.get('test_patches', '?')} patches, {protocol.get('balls', '?')} ball patches, "
         f"{protocol.get('random_negatives', '?')} random + {protocol.get('hard_negatives', '?')} hard negatives "
-        f"({_num(protocol.get('negatives_per_ball'), 2)} negatives per ball)", "",
+        f"({_num(protocol.get('negatives_per_ball'), 2)} negatives per ball patch)", "",
         "## Metrics", "",
     ]
     rows = full_frame_rows(full_frame or [])
