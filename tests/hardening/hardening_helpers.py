@@ -25,7 +25,8 @@ LEFTOVER = re.compile(r"\..+\.(\d+\.[a-z0-9_]{8}\.tmp|old-\d+)")
 SMALL = {
     "simulate": {"logs": 6, "frames_per_log": 60, "environments": ["indoor", "outdoor_sun"], "workers": 2},
     "extract": {"every_nth": 10, "workers": 2},
-    "train": {"epochs": 3, "batch_size": 32, "max_batches_per_epoch": 3, "device": "cpu", "threads": 1},
+    "train": {"epochs": 3, "steps": 0, "batch_size": 32, "max_batches_per_epoch": 3, "device": "cpu", "threads": 1},
+    "finetune": {"train": {"steps": 0}},  # the train section's epochs, not the study's step budget
 }
 
 
