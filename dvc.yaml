@@ -373,7 +373,7 @@ stages:
           cache: false
 
   export:
-    desc: The detector chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
+    desc: The final model of the run chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
     cmd: >-
       python -m pipeline export --results metrics/results.json --model models/final/final.pt
       --out models/ball_detector.onnx --card models/model_card.md
