@@ -332,9 +332,16 @@ def maml_child(order: str, device: str, steps: int, iterations: int, threads: in
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
+    ends = [time.perf_counter()]  # the end of each iteration (the history holds no wall-clock time)
+
+    def tick(row: dict) -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        ends.append(time.perf_counter())
+
     with sampler:
-        result = meta_train(model, tasks, {}, params)
-    seconds = [row["seconds"] for row in result.history[1:]]
+        meta_train(model, tasks, {}, params, on_iteration_end=tick)
+    seconds = np.diff(ends)[1:].tolist()  # the first iteration includes warm-up
     out = {"order": order, "device": device, "steps": steps, "threads": torch.get_num_threads(),
            "it_per_s": 1 / statistics.median(seconds),
            "rss_growth_mb": sampler.growth_mb}

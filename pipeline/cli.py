@@ -4,9 +4,12 @@ print a summary). The cores live in their own modules and never parse arguments.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.errors import PipelineError
@@ -258,10 +261,37 @@ def _check_params(args: argparse.Namespace) -> None:
     print(f"check-params: {args.params} is valid ({len(SECTIONS)} sections)")
 
 
+def _prog() -> str:
+    """How the user called us: ``ssl-ball`` (the console script) or ``python -m pipeline``."""
+    name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+    return "python -m pipeline" if name in ("", "__main__.py", "-c") else name
+
+
+@contextlib.contextmanager
+def logging_to_stderr(quiet: bool = False, verbose: bool = False) -> Iterator[None]:
+    """The package's messages (what a stage is doing, resumes, the fused-kernel build) on stderr
+    while a command runs; per-epoch lines only with ``verbose`` (the progress bar shows them).
+    The logger is left as it was afterwards (``main`` may run inside another program or a test)."""
+    logger = logging.getLogger("pipeline")
+    level = logger.level
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger.setLevel(logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO)
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog=_prog(), description="The stages of the self-supervised ball-detection study, one command each "
+                                  "(dvc repro runs them as dvc.yaml says); settings come from the params file.")
     parser.add_argument("--params", default=str(DEFAULT_PARAMS), help="params file (default: %(default)s)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars; warnings only")
+    parser.add_argument("--verbose", action="store_true", help="also log every epoch and other details")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("check-params", help="check every setting of the params file (types, ranges, names)",
@@ -504,7 +534,8 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
-        args.run(args)
+        with logging_to_stderr(args.quiet, args.verbose):
+            args.run(args)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

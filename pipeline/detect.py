@@ -124,7 +124,7 @@ def iter_frames(inputs: Iterable[str | Path], every_nth: int = 1, frame_ids: Ite
             for number, image in enumerate(images):
                 if info.every_nth_applies and not select.keep(image.camera):
                     continue
-                fid = schema.frame_id(source.name, image.camera, number)
+                fid = schema.frame_id(source.name, image.camera, number, image.key)
                 if wanted is not None and fid not in wanted:
                     continue
                 try:
@@ -528,7 +528,9 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
             result.metrics = {**frame_ap(result.detections, truth.table(), labelled),
                               "frames_processed": len(result.frames), "labels": str(labels)}
         store.write_table(tmp / "detections.parquet", result.detections, schema.DETECTIONS)
-        result.frames.to_csv(tmp / "frames.csv", index=False)
+        # Outputs hold no wall-clock time (a re-run must write the same files): the frame rate is
+        # printed by the summary, and measured by benchmarks/latency.py.
+        result.frames.drop(columns="seconds").to_csv(tmp / "frames.csv", index=False)
         f = result.frames
         name = name or ", ".join(map(str, inputs))
         summary = {"name": name, "model": str(model), "inputs": [str(p) for p in inputs],
@@ -536,7 +538,6 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
                    "frames": len(f), "detections": len(result.detections),
                    "candidates_per_frame": {"mean": float(f["candidates"].mean()), "min": int(f["candidates"].min()),
                                             "max": int(f["candidates"].max())},
-                   "frames_per_second": float(len(f) / f["seconds"].sum()) if f["seconds"].sum() else None,
                    "config": dict(config.__dict__), "problems": problems[:100]}
         if result.metrics is not None:
             summary = {"full_frame": result.metrics, **summary}

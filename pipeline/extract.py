@@ -255,7 +255,7 @@ def _extract_source(s: Source, writer: store.FramesWriter, pool: ThreadPoolExecu
                 report.not_selected += 1
                 continue
             meta = {
-                "frame_id": schema.frame_id(s.name, image.camera, number), "source": report.source,
+                "frame_id": schema.frame_id(s.name, image.camera, number, image.key), "source": report.source,
                 "source_path": str(s.path), "source_format": info.format, "camera": image.camera,
                 "timestamp_ns": image.timestamp_ns, "frame_number": number, "width": image.width,
                 "height": image.height, "condition": info.condition, "original_name": image.name,

@@ -40,7 +40,7 @@ end bit-identical.
 
 Output: ``models/pretext/maml.pt`` in the pretext checkpoints' format (kind ``maml``: the
 detector's extractor + heads, and the inner-loop settings in ``extra``), the curves CSV
-(iteration, pre_query_loss, post_query_loss, val_pre, val_post, seconds; the val cells are
+(iteration, pre_query_loss, post_query_loss, val_pre, val_post; the val cells are
 empty between validations), a PNG of the curves and, optionally, a JSON report with the task
 list and its sizes.
 
@@ -94,7 +94,7 @@ log = logging.getLogger(__name__)
 
 CONDITION_SOURCES = ("auto", "metadata", "kmeans")
 INNER_LAYERS = ("all", "heads")
-CSV_COLUMNS = ["iteration", "pre_query_loss", "post_query_loss", "val_pre", "val_post", "seconds"]
+CSV_COLUMNS = ["iteration", "pre_query_loss", "post_query_loss", "val_pre", "val_post"]
 # Settings a resumed run may change: they do not change the maths on the CPU.
 _RESUMABLE_CHANGES = ("device", "threads", "progress")
 
@@ -482,7 +482,6 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
 
             bar = tqdm(total=params.meta_iterations, initial=start, desc="maml", unit="it", dynamic_ncols=True)
         for it in range(start + 1, params.meta_iterations + 1):
-            t0 = time.perf_counter()
             rng = epoch_rng(params.seed, it)
             batch = rng.choice(len(task_names), params.meta_batch, replace=params.meta_batch > len(task_names))
             optimizer.zero_grad(set_to_none=True)
@@ -510,7 +509,6 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
                 if row["val_post"] < best_val:
                     best_val, best_iteration = row["val_post"], it
                     best_state = _cpu_copy(model.state_dict())
-            row["seconds"] = round(time.perf_counter() - t0, 4)
             history.append(row)
             if state_path is not None and (last or (params.checkpoint_every and it % params.checkpoint_every == 0)):
                 _save_meta_state(state_path, fingerprint, model, optimizer, it, history, best_val, best_iteration,
@@ -592,8 +590,7 @@ class MamlStageResult:
         return {"condition_source": self.condition_source, "tasks": [t.to_dict() for t in self.tasks],
                 "init": self.init, "iterations": len(self.meta.history), "best_iteration": self.meta.best_iteration,
                 "val_pre": best.get("val_pre"), "val_post": best.get("val_post"),
-                "train_pre_final": final.get("pre_query_loss"), "train_post_final": final.get("post_query_loss"),
-                "seconds": round(self.seconds, 2)}
+                "train_pre_final": final.get("pre_query_loss"), "train_post_final": final.get("post_query_loss")}
 
     def summary(self) -> str:
         r = self.report()
@@ -602,7 +599,7 @@ class MamlStageResult:
         val = (f"; val query loss {r['val_pre']:.4f} -> {r['val_post']:.4f} after adaptation"
                if r["val_post"] is not None else "")
         return (f"maml: {r['iterations']} meta-iterations over {self.condition_source} tasks [{tasks}] in "
-                f"{r['seconds']:.0f} s{val} (kept iteration {r['best_iteration']})")
+                f"{self.seconds:.0f} s{val} (kept iteration {r['best_iteration']})")
 
 
 def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: str | Path,

@@ -136,8 +136,13 @@ def safe_name(name: str) -> str:
     return _UNSAFE.sub("-", name).strip("-") or "unnamed"
 
 
-def frame_id(source: str, camera: str, frame_number: int) -> str:
-    """The one definition of a frame's id; also the file stem when frames are exported."""
+def frame_id(source: str, camera: str, frame_number: int, key: str | None = None) -> str:
+    """The one definition of a frame's id; also the file stem when frames are exported and of
+    detect's overlays. A log's frame: ``<source>_<camera>_<number>``; an image of a folder
+    (``key``: its path in the folder) keeps its file's name, ``<source>_<path>``, so that every
+    table row and overlay says which file a person should open."""
+    if key:
+        return f"{safe_name(source)}_{safe_name(key)}"
     return f"{safe_name(source)}_{safe_name(camera)}_{frame_number:06d}"
 
 # Full-frame detections of the ball detector (``pipeline.detect``): one row per detected ball.

@@ -17,7 +17,7 @@ What the loop guarantees:
   model returned holds the best epoch's weights, or the last epoch's (``keep: last``: a small
   validation set is a noisy judge of which epoch is best).
 * A NaN / inf loss stops training with a PipelineError naming the epoch and batch.
-* Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, seconds, lr), written
+* Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, lr; no wall-clock time, so a re-run writes the same file), written
   atomically, and the same values through dvclive (``plots/metrics/*.tsv`` + ``metrics.json``).
 
 dvclive and resuming: ``Live(resume=True)`` continues from the step in its own ``metrics.json``
@@ -332,7 +332,7 @@ def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
 
 def _columns(history: list[dict]) -> list[str]:
     first = ["epoch", "train_loss", "val_loss"]
-    last = ["seconds", "lr"]
+    last = ["lr"]
     middle = sorted({k for row in history for k in row} - set(first) - set(last))
     return first + middle + last
 
@@ -341,7 +341,7 @@ def write_history_csv(path: str | Path, history: list[dict], columns: list[str] 
     """The whole history as CSV, atomically (a crash never leaves a truncated file).
 
     ``columns``: the header in this order (default: the training loop's epoch, train_loss,
-    val_loss, ..., seconds, lr); a row without a column's value leaves its cell empty."""
+    val_loss, ..., lr); a row without a column's value leaves its cell empty."""
     buf = io.StringIO()
     writer = csv.DictWriter(buf, columns or _columns(history), lineterminator="\n", extrasaction="ignore")
     writer.writeheader()
@@ -481,7 +481,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
     else:
         state = None
         if resume:
-            log.info("no training state at %s: starting afresh", state_path)
+            log.debug("no training state at %s: starting afresh", state_path)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -498,7 +498,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
     layers = contextlib.ExitStack()
     try:
         if layers.enter_context(fused_layers(config.fused_kernels and device.type == "cpu")):
-            log.info("%s: separable layers run through the fused CPU kernel", task.name)
+            log.debug("%s: separable layers run through the fused CPU kernel", task.name)
         if progress:
             from tqdm import tqdm
 
@@ -538,7 +538,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
             row = {"epoch": epoch, "train_loss": train_metrics.pop("loss"), "val_loss": val_metrics.pop("loss")}
             row.update({f"train_{k}": v for k, v in train_metrics.items()})
             row.update({f"val_{k}": v for k, v in val_metrics.items()})
-            row.update({"seconds": round(time.perf_counter() - started, 3), "lr": lr})
+            row["lr"] = lr  # no wall-clock time in the history: a re-run must write the same file
             history.append(row)
             if row["val_loss"] < best_val:
                 best_val, best_epoch, bad_epochs = row["val_loss"], epoch, 0
@@ -554,8 +554,8 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
             live.log(row)
             if bar is not None:
                 bar.set_postfix(epoch=epoch, train=f"{row['train_loss']:.4f}", val=f"{row['val_loss']:.4f}")
-            log.info("%s epoch %d: train %.5f val %.5f (%.1f s)", task.name, epoch, row["train_loss"],
-                     row["val_loss"], row["seconds"])
+            log.debug("%s epoch %d: train %.5f val %.5f (%.1f s)", task.name, epoch, row["train_loss"],
+                     row["val_loss"], time.perf_counter() - started)
             if stopped:
                 log.info("%s: early stop after epoch %d (best %d)", task.name, epoch, best_epoch)
             if on_epoch_end is not None:

@@ -32,6 +32,38 @@ def test_console_script_is_declared():
     assert 'ssl-ball = "pipeline.cli:main"' in (ROOT / "pyproject.toml").read_text()
 
 
+@pytest.mark.parametrize("argv0, prog", [("/venv/bin/ssl-ball", "ssl-ball"),
+                                         (str(ROOT / "pipeline" / "__main__.py"), "python -m pipeline")])
+def test_usage_names_the_command_the_user_typed_and_the_description_is_whole(monkeypatch, capsys, argv0, prog):
+    monkeypatch.setattr(sys, "argv", [argv0])
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: {prog} ")
+    description = " ".join(out.split("\n\n")[1].split())
+    assert description.endswith(".") and "params file" in description
+
+
+def test_log_messages_reach_stderr_while_a_command_runs(capsys):
+    import logging
+
+    from pipeline.cli import logging_to_stderr
+
+    log = logging.getLogger("pipeline.somewhere")
+    before = logging.getLogger("pipeline").level
+    with logging_to_stderr():
+        log.info("building something")
+        log.debug("epoch 3")
+    with logging_to_stderr(verbose=True):
+        log.debug("epoch 4")
+    with logging_to_stderr(quiet=True):
+        log.info("hidden")
+        log.warning("a warning")
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["building something", "epoch 4", "a warning"]
+    assert logging.getLogger("pipeline").level == before and not logging.getLogger("pipeline").handlers
+
+
 def test_bad_input_exits_non_zero_with_the_file_named(tmp_path, capsys):
     bad = tmp_path / "broken.log"
     bad.write_bytes(b"\x09not a log at all")

@@ -297,8 +297,9 @@ def test_frame_ap_equals_hand_computed_values():
 def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained, tmp_path):
     folder = tmp_path / "images"
     folder.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(folder / f"upper_{i:06d}.png"), cv2.cvtColor(make_frame(i + 5), cv2.COLOR_RGB2BGR))
+    names = ["upper_000000.png", "alfie_lm_ball_line0001.jpg", "near goal.png"]  # SimRobot's and others
+    for i, name in enumerate(names):
+        cv2.imwrite(str(folder / name), cv2.cvtColor(make_frame(i + 5), cv2.COLOR_RGB2BGR))
     frames = list(iter_frames([folder]))
     assert len(frames) == 3 and frames[0][1].shape == (240, 320, 3)
     ids = [m["frame_id"] for m, _ in frames]
@@ -316,6 +317,10 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     assert (out / "video").glob("*.mp4") and all(p.stat().st_size > 0 for p in (out / "video").glob("*.mp4"))
     per_frame = pd.read_csv(out / "frames.csv")
     assert list(per_frame["frame_id"]) == ids and (per_frame["candidates"] > 0).all()
+    # An image folder's frames are named by their files (a person checking a miss opens that file).
+    assert ids == ["images_alfie_lm_ball_line0001", "images_near-goal", "images_upper_000000"]
+    # No wall-clock time in what is written: a re-run writes the same files (dvc.lock stays put).
+    assert "seconds" not in per_frame and "frames_per_second" not in (out / "summary.json").read_text()
     assert result.metrics["ap50"] > 0.5 and result.metrics["balls"] == 3
     assert "full-frame ball AP@0.5" in result.summary().splitlines()[0]  # the headline comes first
     import json

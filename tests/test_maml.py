@@ -392,8 +392,8 @@ def test_meta_training_is_deterministic_and_resumes_exactly(splits_dir, tmp_path
     c = load_checkpoint(tmp_path / "c.pt")
     assert all(torch.equal(v, c.extractor_state[k]) for k, v in a.extractor_state.items())
     assert all(torch.equal(v, c.heads_state[k]) for k, v in a.heads_state.items())
-    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a.csv").drop(columns="seconds"),
-                                  pd.read_csv(tmp_path / "c.csv").drop(columns="seconds"))
+    # No wall-clock column: a resumed run writes the very bytes an uninterrupted one does.
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "c.csv").read_bytes()
 
 
 def test_adapt_improves_a_condition_held_out_of_meta_training(splits_dir, tmp_path, capsys):

@@ -73,7 +73,8 @@ def test_fit_reduces_the_loss(name, tmp_path):
     assert result.epochs_run == 12 and 1 <= result.best_epoch <= 12
     rows = list(csv.DictReader(open(tmp_path / "curves.csv")))
     assert [int(r["epoch"]) for r in rows] == list(range(1, 13))
-    assert {"epoch", "train_loss", "val_loss", "seconds", "lr"} <= set(rows[0])
+    assert {"epoch", "train_loss", "val_loss", "lr"} <= set(rows[0])
+    assert "seconds" not in rows[0]  # no wall-clock time: a re-run writes the same file (dvc.lock stays put)
     if name == "triplet":
         assert "train_active_triplets" in rows[0]
 
@@ -87,11 +88,6 @@ def _stop_after(epoch):
         if row["epoch"] == epoch:
             raise Interrupt
     return hook
-
-
-def _csv_without_seconds(path):
-    df = pd.read_csv(path)
-    return df.drop(columns="seconds")
 
 
 @pytest.mark.parametrize("name", ["detector", "triplet"])
@@ -110,8 +106,7 @@ def test_resume_after_interruption_is_bit_identical(name, tmp_path):
     a, b = whole.state_dict(), resumed.state_dict()
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
-    pd.testing.assert_frame_equal(_csv_without_seconds(tmp_path / "a" / "curves.csv"),
-                                  _csv_without_seconds(tmp_path / "b" / "curves.csv"))
+    assert (tmp_path / "a" / "curves.csv").read_bytes() == (tmp_path / "b" / "curves.csv").read_bytes()
     # dvclive's TSVs hold each epoch once (the history is replayed, not appended to).
     for d in ("a", "b"):
         tsv = pd.read_csv(tmp_path / d / "live" / "plots" / "metrics" / "val_loss.tsv", sep="\t")

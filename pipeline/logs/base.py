@@ -34,6 +34,7 @@ class LogImage:
     step: int = 0
     offset: int | None = None  # byte offset in the file, for error messages
     name: str | None = None  # original file name for image folders
+    key: str | None = None  # image folders: what names the frame in its id (the file's path, see frame_id)
 
 
 def decode(encoding: str, payload: bytes | np.ndarray, width: int, height: int, step: int = 0) -> np.ndarray:

@@ -10,12 +10,14 @@ from __future__ import annotations
 import functools
 import os
 import re
+from collections import Counter
 from collections.abc import Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from pipeline.errors import InputError
 from pipeline.imaging import FrameError
 from pipeline.logs.base import LogImage, ReadReport, SourceInfo
+from pipeline.schema import safe_name
 
 HEAD_BYTES = 12
 # Extensions still count when the content does not look like an image: a broken download saved
@@ -101,10 +103,10 @@ class FolderReader:
             every_nth_applies=False,
             extra={"image_files": len(images), "ignored_files": ignored},
         )
-        return info, (self._image(rel, file_path) for rel, file_path in images)
+        return info, (self._image(rel, file_path, key) for (rel, file_path), key in zip(images, _keys(images)))
 
     @staticmethod
-    def _image(rel: str, file_path: Path) -> LogImage:
+    def _image(rel: str, file_path: Path, key: str) -> LogImage:
         camera, timestamp_ns = camera_and_time(file_path.name)
         return LogImage(
             camera=camera,
@@ -112,7 +114,19 @@ class FolderReader:
             encoding="compressed",
             fetch=functools.partial(_read_bytes, file_path, rel),
             name=rel,
+            key=key,
         )
+
+
+def _keys(images: list[tuple[str, Path]]) -> list[str]:
+    """What names each image in its frame id: its relative path without the extension; with it
+    where two files differ only there (``a.jpg``, ``a.png``); with the image's number as well
+    where even that is shared (``a b.jpg``, ``a-b.jpg``: the same safe name), so ids stay unique."""
+    stems = [safe_name(str(PurePosixPath(rel).with_suffix(""))) for rel, _ in images]
+    counts = Counter(stems)
+    keys = [stem if counts[stem] == 1 else safe_name(rel) for stem, (rel, _) in zip(stems, images)]
+    counts = Counter(keys)
+    return [key if counts[key] == 1 else f"{key}_{number:06d}" for number, key in enumerate(keys)]
 
 
 READER = FolderReader()

@@ -24,6 +24,7 @@ import logging
 import os
 import platform
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -102,10 +103,15 @@ def _build() -> ModuleType | None:
                     tmp.write_bytes(source.read_bytes())
                     os.replace(tmp, copy)
                 sources.append(str(copy))
-            if not any(build_dir.glob(f"{build_dir.name}*.so")):
-                log.info("building the fused CPU kernels in %s (once per machine, about a minute)", build_dir)
-            return cpp_load(name=build_dir.name, sources=sources, extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"],
-                            build_directory=str(build_dir), verbose=False)
+            building = not any(build_dir.glob(f"{build_dir.name}*.so"))
+            if building:
+                log.info("building the fused CPU kernels in %s (once per machine, about a minute)...", build_dir)
+            started = time.perf_counter()
+            module = cpp_load(name=build_dir.name, sources=sources, extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"],
+                              build_directory=str(build_dir), verbose=False)
+            if building:
+                log.info("built the fused CPU kernels in %.0f s", time.perf_counter() - started)
+            return module
     except Exception as exc:  # noqa: BLE001 - any build failure means "use PyTorch"
         log.warning("fused kernels unavailable, using PyTorch layers: %s", str(exc).strip()[:500])
         return None

@@ -52,13 +52,12 @@ def load(path: Path) -> dict:
 
 
 def curves(path: Path) -> pd.DataFrame:
-    return pd.read_csv(path).drop(columns="seconds")  # wall time: the one column that may differ
+    return pd.read_csv(path)
 
 
 def live_curves(live: Path) -> dict[str, pd.DataFrame]:
-    """dvclive's per-metric TSVs without their wall-clock columns (timestamp; the seconds metric)."""
-    return {p.stem: pd.read_csv(p, sep="\t").drop(columns="timestamp", errors="ignore")
-            for p in sorted((live / "plots" / "metrics").glob("*.tsv")) if p.stem != "seconds"}
+    """dvclive's per-metric TSVs (they hold no wall-clock column: no timestamp, no seconds)."""
+    return {p.stem: pd.read_csv(p, sep="\t") for p in sorted((live / "plots" / "metrics").glob("*.tsv"))}
 
 
 def assert_same_live(a: Path, b: Path) -> None:

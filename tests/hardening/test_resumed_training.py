@@ -38,10 +38,10 @@ def test_pretrain_killed_after_an_epoch_resumes_to_the_uninterrupted_checkpoint(
     assert saved["epoch"] == 1  # killed in the second epoch
     assert snapshot(part / "edge.pt", part / "edge.png") == previous
 
-    run(_pretrain("part"), repo)
+    resumed = run(_pretrain("part"), repo)
+    # It resumed from the killed run's state (the CLI logs it), it did not start over.
+    assert "resuming edge from epoch 1" in resumed.stderr, resumed.stderr[-2000:]
     assert_same(load(whole / "edge.pt"), load(part / "edge.pt"))
     pd.testing.assert_frame_equal(curves(whole / "edge.csv"), curves(part / "edge.csv"))
-    # It resumed (epoch 1 is the killed run's own row, wall time included), it did not start over.
-    assert pd.read_csv(part / "edge.csv")["seconds"][0] == saved["history"][0]["seconds"]
     assert_same_live(whole / "live", part / "live")
     assert not state.exists() and leftovers(part) == []

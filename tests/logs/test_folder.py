@@ -105,6 +105,23 @@ def test_order_is_by_relative_posix_path_not_creation_order(tmp_path: Path):
     assert [i.name for i in images] == ["a/z.png", "img10.png", "img2.png", "m/a.png", "z.png"]
 
 
+def test_each_image_is_keyed_by_its_own_path_and_keys_stay_unique(tmp_path: Path):
+    names = ["alfie_ball_line0001.jpg", "a.jpg", "a.png", "sub/x y.png", "sub/x-y.png", "upper_000040.png"]
+    for name in names:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(tmp_path / name), _bgr(1))
+    _, images, _ = _open(tmp_path)
+    keys = {i.name: i.key for i in images}
+    assert keys == {"a.jpg": "a.jpg", "a.png": "a.png",  # differ only in the extension: keep it
+                    "alfie_ball_line0001.jpg": "alfie_ball_line0001",
+                    "sub/x y.png": "sub-x-y.png_000003", "sub/x-y.png": "sub-x-y.png_000004",  # one safe name
+                    "upper_000040.png": "upper_000040"}
+    from pipeline import schema
+
+    ids = [schema.frame_id("imgs", i.camera, n, i.key) for n, i in enumerate(images)]
+    assert len(set(ids)) == len(ids) and "imgs_alfie_ball_line0001" in ids
+
+
 def test_simrobot_names_give_camera_and_time(tmp_path: Path):
     names = ["upper_000040.png", "lower_001234.png", "upper_12345678.png", "upper_12.png", "front_000001.png"]
     for name in names:
