@@ -73,7 +73,6 @@ stages:
       - data/labels/pseudo.parquet
       - reports/prelabel/report.md
       - reports/prelabel/scores.png
-    metrics:
       - reports/prelabel/quality.json:
           cache: false
 
@@ -125,7 +124,6 @@ stages:
       - data/labels/refined
       - reports/refine/audit.md
       - reports/refine/per_frame.csv
-    metrics:
       - reports/refine/audit.json:
           cache: false
 
@@ -145,7 +143,6 @@ stages:
       - split
     outs:
       - data/splits
-    metrics:
       - reports/split/summary.json:
           cache: false
 
@@ -172,7 +169,6 @@ stages:
       outs:
         - models/pretext/${item}.pt
         - reports/pretext/${item}.png
-      metrics:
         - metrics/pretext/${item}/metrics.json:
             cache: false
       plots:
@@ -201,13 +197,12 @@ stages:
     outs:
       - models/pretext/maml.pt
       - reports/maml/curves.png
+      - reports/maml/summary.json:
+          cache: false
     plots:
       - reports/maml/curves.csv:
           x: iteration
           y: post_query_loss
-          cache: false
-    metrics:
-      - reports/maml/summary.json:
           cache: false
 
   finetune:
@@ -259,7 +254,6 @@ stages:
       - finetune.label_fractions
     outs:
       - metrics/predictions.parquet
-    metrics:
       - metrics/results.json:
           cache: false
 
@@ -292,7 +286,7 @@ stages:
       python -m pipeline report --results metrics/results.json --predictions metrics/predictions.parquet
       --splits data/splits --curves metrics/finetuned --pretext metrics/pretext --audit reports/refine/audit.json
       --quality reports/prelabel/quality.json --split-summary reports/split/summary.json
-      --markdown metrics/results.md --plots metrics/plots --html reports/index.html
+      --markdown metrics/results.md --plots metrics/plots --html reports/index.html --headline metrics/headline.json
       --detect reports/detect/metrics.json reports/detect/real.json --overlays reports/detect/demo reports/detect/real
     deps:
       - reports/params/check.json
@@ -317,6 +311,9 @@ stages:
           cache: false
       - reports/index.html
       - reports/figures
+    metrics:
+      - metrics/headline.json:
+          cache: false
 
   detect-demo:
     desc: Full-frame detection with the chosen model on the demo's test-split frames; overlays and full-frame AP
@@ -341,7 +338,6 @@ stages:
       - patches.ball_share
     outs:
       - reports/detect/demo
-    metrics:
       - reports/detect/metrics.json:
           cache: false
 
@@ -368,7 +364,6 @@ stages:
       - refine.yolo_names
     outs:
       - reports/detect/real
-    metrics:
       - reports/detect/real.json:
           cache: false
 
@@ -393,47 +388,25 @@ stages:
       - models/ball_detector.onnx
       - models/model_card.md
 
+# One chart per file of each folder (report writes one per initialisation of finetune.inits), each
+# comparing revisions / experiments; the PNGs render offline in `dvc plots show` (the charts load
+# Vega from a CDN there; reports/index.html is the offline report).
 plots:
-  - val_loss_by_init:
+  - metrics/plots/val_loss:
       template: linear
       title: Validation loss of the fine-tuned detector, mean over seeds (largest label fraction)
       x: epoch
-      y:
-        metrics/plots/val_loss/random.csv: val_loss
-        metrics/plots/val_loss/colorization.csv: val_loss
-        metrics/plots/val_loss/edge.csv: val_loss
-        metrics/plots/val_loss/triplet.csv: val_loss
-        metrics/plots/val_loss/maml.csv: val_loss
-  - label_efficiency_f1:
+      y: val_loss
+  - metrics/plots/label_efficiency:
       template: linear
-      title: Test F1 against the labelled fraction of the train split
+      title: Test F1 and mAP@0.70-0.95 against the labelled fraction of the train split
       x: fraction
-      y:
-        metrics/plots/label_efficiency/random.csv: f1
-        metrics/plots/label_efficiency/colorization.csv: f1
-        metrics/plots/label_efficiency/edge.csv: f1
-        metrics/plots/label_efficiency/triplet.csv: f1
-        metrics/plots/label_efficiency/maml.csv: f1
-  - label_efficiency_map:
-      template: linear
-      title: Test mAP@0.70-0.95 against the labelled fraction
-      x: fraction
-      y:
-        metrics/plots/label_efficiency/random.csv: map_70_95
-        metrics/plots/label_efficiency/colorization.csv: map_70_95
-        metrics/plots/label_efficiency/edge.csv: map_70_95
-        metrics/plots/label_efficiency/triplet.csv: map_70_95
-        metrics/plots/label_efficiency/maml.csv: map_70_95
-  - precision_recall:
+      y: [f1, map_70_95]
+  - metrics/plots/pr:
       template: simple
       title: Precision-recall on the test patches (seeds pooled)
       x: recall
-      y:
-        metrics/plots/pr/random.csv: precision
-        metrics/plots/pr/colorization.csv: precision
-        metrics/plots/pr/edge.csv: precision
-        metrics/plots/pr/triplet.csv: precision
-        metrics/plots/pr/maml.csv: precision
+      y: precision
   - reports/figures/val_loss.png
   - reports/figures/label_efficiency.png
   - reports/figures/pr.png

@@ -199,7 +199,8 @@ def _report(args: argparse.Namespace) -> None:
     result = write_report(Path(args.results), Path(args.predictions), Path(args.splits), Path(args.curves),
                           Path(args.audit), Path(args.quality), Path(args.split_summary), Path(args.markdown),
                           Path(args.plots), Path(args.html), pretext_dir=Path(args.pretext) if args.pretext else None,
-                          detect_metrics=args.detect or [], overlays=args.overlays or [])
+                          detect_metrics=args.detect or [], overlays=args.overlays or [],
+                          headline_json=Path(args.headline) if args.headline else None)
     print(result.text())
 
 
@@ -255,7 +256,11 @@ def _check_params(args: argparse.Namespace) -> None:
 
     problems = check_file(args.params)
     if problems:
-        raise PipelineError(f"{args.params}: {len(problems)} invalid setting(s):\n  " + "\n  ".join(problems))
+        # `dvc exp run -S` writes its values into params.yaml before this stage runs, and leaves
+        # them there when the run fails: say how to get the file back.
+        raise PipelineError(f"{args.params}: {len(problems)} invalid setting(s):\n  " + "\n  ".join(problems)
+                            + f"\n(after a failed `dvc exp run -S ...`: `git checkout {args.params}"
+                              f"{' ' + args.out if args.out else ''}` restores what DVC changed)")
     if args.out:
         store.write_json(Path(args.out), {"params": str(args.params), "sections": list(SECTIONS), "ok": True})
     print(f"check-params: {args.params} is valid ({len(SECTIONS)} sections)")
@@ -472,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics): "
                                                                "the report's first section")
     p.add_argument("--overlays", nargs="+", metavar="DIR", help="detect output folders whose overlays to show")
+    p.add_argument("--headline", help="write the few figures compared across experiments here (JSON; the "
+                                      "study's dvc metrics)")
     p.set_defaults(run=_report)
 
     p = sub.add_parser("detect", help="full-frame ball detection with the patch model (+ overlays, full-frame AP)",

@@ -31,7 +31,8 @@ from pipeline.imaging import FrameError
 from pipeline.patches import _crop, ball_window
 from pipeline.proposals import MIN_SIDE, DetectConfig, make_generator
 
-__all__ = ["DetectConfig", "DetectResult", "OnnxScorer", "TorchScorer", "detect_frames", "frame_ap", "iter_frames",
+__all__ = ["DetectConfig", "DetectResult", "OnnxScorer", "TorchScorer", "detect_frames", "frame_ap", "frame_outcomes",
+           "iter_frames",
            "load_scorer", "run_detect", "split_frame_ids", "FrameTruth"]
 
 Frame = tuple[dict, np.ndarray]
@@ -425,6 +426,32 @@ def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable
     return out
 
 
+def frame_outcomes(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable[str], threshold: float,
+                   iou: float = 0.5) -> pd.DataFrame:
+    """Per frame of ``frame_ids``: labelled balls, hits, misses and false positives of the
+    detections at or above ``threshold`` (what an overlay shows), matched greedily by score at
+    circle IoU >= ``iou``; so a person (and the report) can go straight to the frames that fail."""
+    truth = label_circles(labels)
+    det = detections[detections["score"] >= threshold]
+    det_by = {k: g.sort_values("score", ascending=False, kind="stable") for k, g in det.groupby("frame_id")}
+    tru_by = {k: g[["cx", "cy", "r"]].to_numpy(np.float64) for k, g in truth.groupby("frame_id")}
+    rows = []
+    for frame_id in frame_ids:
+        d = det_by.get(frame_id)
+        pred = np.zeros((0, 3)) if d is None else d[["cx", "cy", "r"]].to_numpy(np.float64)
+        true = tru_by.get(frame_id, np.zeros((0, 3)))
+        ious = metrics.circle_iou(pred, true)
+        taken = np.zeros(len(true), bool)
+        for row in ious:  # highest score first
+            free = np.flatnonzero(~taken & (row >= iou))
+            if len(free):
+                taken[free[np.argmax(row[free])]] = True
+        hits = int(taken.sum())
+        rows.append({"frame_id": frame_id, "balls": len(true), "hits": hits, "misses": len(true) - hits,
+                     "false_positives": len(pred) - hits})
+    return pd.DataFrame(rows, columns=["frame_id", "balls", "hits", "misses", "false_positives"])
+
+
 # ------------------------------------------------------------------------------ drawing
 DETECTION_COLOUR = (255, 64, 0)  # RGB: orange-red
 TRUTH_COLOUR = (0, 255, 255)  # RGB: cyan
@@ -440,12 +467,15 @@ def draw(rgb: np.ndarray, detections: pd.DataFrame, truth: pd.DataFrame | None =
     if truth is not None:
         for cx, cy, r in truth[["cx", "cy", "r"]].to_numpy(np.float64):
             cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), TRUTH_COLOUR, 1, cv2.LINE_AA, shift)
+    scale = max(0.45, out.shape[0] / 800)  # readable on a 320x240 lower image and a 640x480 upper one
     for cx, cy, r, s in detections[["cx", "cy", "r", "score"]].to_numpy(np.float64):
         if s < threshold:
             continue
         cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), DETECTION_COLOUR, 2, cv2.LINE_AA, shift)
-        org = (int(max(0, cx - r)), int(max(10, cy - r - 3)))
-        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, DETECTION_COLOUR, 1, cv2.LINE_AA)
+        org = (int(max(0, cx - r)), int(max(12, cy - r - 4)))
+        # Dark outline under the text: the score stays legible on white lines and bright field.
+        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, DETECTION_COLOUR, 1, cv2.LINE_AA)
     return out
 
 
@@ -488,7 +518,8 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
                metrics_path: str | Path | None = None, fps: float = 10.0, progress: bool = True,
                name: str | None = None) -> DetectResult:
     """The ``detect`` command's core: ``out/detections.parquet`` (schema.DETECTIONS),
-    ``out/frames.csv`` (candidates and detections per frame), ``out/summary.json``; with
+    ``out/frames.csv`` (candidates and detections per frame; with labels its balls, hits, misses
+    and false positives at ``draw_threshold``), ``out/summary.json``; with
     ``draw_overlays`` ``out/overlays/*.png``, with ``video`` ``out/video/*.mp4``; with ``labels``
     (a LABELS Parquet table, or an annotation export read through ``refine_config``: see
     :class:`FrameTruth`) the full-frame AP over the labelled frames, in the summary and at
@@ -530,7 +561,12 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
         store.write_table(tmp / "detections.parquet", result.detections, schema.DETECTIONS)
         # Outputs hold no wall-clock time (a re-run must write the same files): the frame rate is
         # printed by the summary, and measured by benchmarks/latency.py.
-        result.frames.drop(columns="seconds").to_csv(tmp / "frames.csv", index=False)
+        per_frame = result.frames.drop(columns="seconds")
+        if truth is not None:  # hits, misses, false positives of the labelled frames (as drawn)
+            outcomes = frame_outcomes(result.detections, truth.table(), labelled, config.draw_threshold)
+            per_frame = per_frame.merge(outcomes, on="frame_id", how="left").astype(
+                {c: "Int64" for c in outcomes.columns[1:]})
+        per_frame.to_csv(tmp / "frames.csv", index=False)
         f = result.frames
         name = name or ", ".join(map(str, inputs))
         summary = {"name": name, "model": str(model), "inputs": [str(p) for p in inputs],

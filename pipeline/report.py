@@ -372,6 +372,42 @@ def headline(results: dict) -> list[str]:
     return lines
 
 
+def headline_metrics(results: dict, detections: list[dict]) -> dict:
+    """The few numbers a person compares across experiments (``dvc metrics show`` / ``dvc exp
+    show``): full-frame AP per detect run, the chosen init's test F1 / IoU / mAP, and each init's
+    mean test F1 at the largest and the smallest label fraction. Everything else stays in
+    results.json, which is an output, not a DVC metric (its hundreds of columns are unreadable)."""
+    out: dict = {}
+    for e in detections:
+        m = e.get("full_frame")
+        if m:
+            key = schema.safe_name(str(e.get("name", "detect")))
+            out.setdefault("frame_ap50", {})[key] = _finite_or_none(m.get("ap50"))
+            out.setdefault("frame_map", {})[key] = _finite_or_none(m.get("map_70_95"))
+    fractions = _fraction_keys(results)
+    if not fractions:
+        return out
+    top = fractions[-1]
+    best = results.get("best") or {}
+    if best.get("init") in results["summary"][top]:
+        s = results["summary"][top][best["init"]]
+        out["best"] = {"init": best["init"], "f1": _mean(s, "f1"), "iou": _mean(s, "iou"),
+                       "map": _mean(s, "map_70_95")}
+    for fraction in dict.fromkeys([top, fractions[0]]):
+        key = "f1" if fraction == top else f"f1_{round(100 * float(fraction))}pct"
+        out[key] = {init: _mean(results["summary"][fraction][init], "f1")
+                    for init in order_inits(results["summary"][fraction])}
+    return out
+
+
+def _mean(summary: dict, metric: str) -> float | None:
+    return _finite_or_none((summary.get(metric) or {}).get("mean"))
+
+
+def _finite_or_none(x) -> float | None:
+    return round(float(x), 4) if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
 def detection_section(entries: list[dict]) -> Section:
     """Full-frame detection first: what a user of the model gets on whole camera frames."""
     s = Section("Full-frame ball detection (the headline)")
@@ -398,16 +434,60 @@ def detection_headline(entries: list[dict]) -> list[str]:
 
 
 def overlay_items(folders: list[Path], per_folder: int = 6) -> list[dict]:
-    """Up to ``per_folder`` overlay PNGs of each detect output folder, evenly spread over its frames."""
+    """Up to ``per_folder`` overlay PNGs of each detect output folder. Where its frames.csv has
+    the labelled outcome of each frame: a mix, in turn a frame with a hit, a miss and a false
+    positive (each kind spread over the frames), then any; else evenly spread over its frames."""
     items = []
     for folder in folders:
-        files = sorted((Path(folder) / "overlays").glob("*.png"))
+        folder = Path(folder)
+        files = {f.stem: f for f in sorted((folder / "overlays").glob("*.png"))}
         if not files:
             continue
-        step = max(1, len(files) // per_folder)
-        for f in files[::step][:per_folder]:
-            items.append({"file": f, "patch_id": f.stem, "caption": f"{Path(folder).name}: {f.stem}"})
+        outcomes = _frame_outcomes(folder / "frames.csv", files)
+        if outcomes is None:
+            step = max(1, len(files) // per_folder)
+            chosen = list(files)[::step][:per_folder]
+        else:
+            kinds = [outcomes.index[outcomes["hits"] > 0], outcomes.index[outcomes["misses"] > 0],
+                     outcomes.index[outcomes["false_positives"] > 0], outcomes.index]
+            queues = [list(_spread(list(k), per_folder)) for k in kinds]
+            chosen = []
+            while len(chosen) < min(per_folder, len(outcomes)) and any(queues):
+                for queue in queues:
+                    while queue and queue[0] in chosen:
+                        queue.pop(0)
+                    if queue and len(chosen) < per_folder:
+                        chosen.append(queue.pop(0))
+        for stem in chosen:
+            caption = f"{folder.name}: {stem}"
+            if outcomes is not None and stem in outcomes.index:
+                o = outcomes.loc[stem]
+                caption += (f" ({_count(o['hits'], 'hit')}, {_count(o['misses'], 'miss', 'misses')}, "
+                            f"{_count(o['false_positives'], 'false positive')})")
+            items.append({"file": files[stem], "patch_id": stem, "caption": caption})
     return items
+
+
+def _frame_outcomes(frames_csv: Path, files: dict) -> pd.DataFrame | None:
+    """The labelled frames' hits / misses / false positives of a detect folder that have an overlay."""
+    try:
+        table = pd.read_csv(frames_csv, dtype={"frame_id": str})
+    except (OSError, ValueError):
+        return None
+    if not {"hits", "misses", "false_positives"} <= set(table.columns):
+        return None
+    table = table.dropna(subset=["hits"])
+    table = table[table["frame_id"].isin(files)]
+    return table.set_index("frame_id")[["hits", "misses", "false_positives"]].astype(int) if len(table) else None
+
+
+def _spread(ids: list, n: int) -> list:
+    """Up to ``n`` of ``ids``, evenly spaced (the first, then every len/n-th)."""
+    return ids[::max(1, len(ids) // n)][:n] if ids else []
+
+
+def _count(n, one: str, many: str | None = None) -> str:
+    return f"{int(n)} {one if int(n) == 1 else many or one + 's'}"
 
 
 def stage_sections(audit: dict | None, quality: dict | None, split: dict | None) -> list[Section]:
@@ -436,8 +516,9 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
         s.p("Not available (no refinement audit file).")
     else:
         s.p(f"{audit.get('frames_reviewed')} of {audit.get('frames_in_store')} frames reviewed "
-            f"({audit.get('frames_unreviewed')} unreviewed, which keep their pseudo-labels: "
-            f"{audit.get('keep_unreviewed')}). A pseudo box paired with a refined one at IoU ≥ "
+            f"({audit.get('frames_unreviewed')} unreviewed, which "
+            f"{'keep their pseudo-labels' if audit.get('keep_unreviewed') else 'are left out of the final labels'}"
+            f"). A pseudo box paired with a refined one at IoU ≥ "
             f"{audit.get('moved_iou')} "
             f"was kept, at IoU in [{audit.get('pair_iou')}, {audit.get('moved_iou')}) moved; unpaired pseudo boxes "
             f"were deleted, unpaired refined ones added. Precision / recall: the pseudo-labels against the refined "
@@ -579,11 +660,14 @@ def _no_data(ax, text: str = "no data") -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes)
 
 
-def _yerr(y, lo, hi):
-    """Error bars from an interval; None where no interval exists (a single seed)."""
+def _yerr(y, lo, hi, bounds=(0.0, 1.0)):
+    """Error bars from an interval, clipped to ``bounds`` (a t-interval over three seeds can
+    reach past what F1 or AP can be); None where no interval exists (a single seed)."""
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return None
-    return np.vstack([np.where(np.isfinite(lo), y - lo, 0), np.where(np.isfinite(hi), hi - y, 0)])
+    lo, hi = np.clip(lo, *bounds), np.clip(hi, *bounds)
+    return np.vstack([np.where(np.isfinite(lo), np.maximum(y - lo, 0), 0),
+                      np.where(np.isfinite(hi), np.maximum(hi - y, 0), 0)])
 
 
 def plot_val_loss(curves: pd.DataFrame, path: Path, fraction: str) -> None:
@@ -612,7 +696,7 @@ def plot_val_loss(curves: pd.DataFrame, path: Path, fraction: str) -> None:
 def plot_label_efficiency(eff: pd.DataFrame, path: Path) -> None:
     from pipeline import plots
 
-    fig, axes = plots.plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
     inits = order_inits(eff["init"].unique())
     for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
         for k, init in enumerate(inits):
@@ -630,7 +714,8 @@ def plot_label_efficiency(eff: pd.DataFrame, path: Path) -> None:
             ax.legend(fontsize=8)
         else:
             _no_data(ax)
-    fig.suptitle("Label efficiency (mean and 95% interval over seeds)")
+        ax.set_ylim(0, 1.02)
+    fig.suptitle("Label efficiency (mean and 95% interval over seeds, clipped to [0, 1])")
     plots.save(fig, path)
 
 
@@ -658,7 +743,7 @@ def plot_pr(pr: pd.DataFrame, path: Path, fraction: str) -> None:
 def plot_conditions(cond: pd.DataFrame, path: Path, fraction: str) -> None:
     from pipeline import plots
 
-    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
     inits = order_inits(cond["init"].unique())
     conditions = sorted(cond["condition"].unique())
     width = 0.8 / max(len(inits), 1)
@@ -672,11 +757,12 @@ def plot_conditions(cond: pd.DataFrame, path: Path, fraction: str) -> None:
                    yerr=err, capsize=2, color=colour(init, inits), label=init_name(init))
         ax.set_xticks(np.arange(len(conditions)), conditions, rotation=15)
         ax.set_ylabel(label)
+        ax.set_ylim(0, 1.02)
         if inits:
             ax.legend(fontsize=7)
         else:
             _no_data(ax)
-    fig.suptitle(f"Per condition (label fraction {fraction}; mean and 95% interval over seeds)")
+    fig.suptitle(f"Per condition (label fraction {fraction}; mean and 95% interval over seeds, clipped to [0, 1])")
     plots.save(fig, path)
 
 
@@ -833,14 +919,16 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                  audit_json: Path | None, quality_json: Path | None, split_summary_json: Path | None,
                  out_md: Path, plots_dir: Path, html_path: Path, figures_dir: Path | None = None,
                  pretext_dir: Path | None = None, data_note: str | None = None, per_gallery: int = 12,
-                 zoom: int = 4, detect_metrics: list[Path] = (), overlays: list[Path] = ()) -> ReportResult:
+                 zoom: int = 4, detect_metrics: list[Path] = (), overlays: list[Path] = (),
+                 headline_json: Path | None = None) -> ReportResult:
     """Write ``out_md``, the plot data in ``plots_dir``, PNG figures and gallery patches in
     ``figures_dir`` (default ``<html dir>/figures``) and ``html_path``, which references them relatively.
 
     ``curves_dir`` holds ``<init>-<seed>/<run>.csv`` (per-epoch curves of fine-tuning),
     ``pretext_dir`` the pretext curves ``<task>.csv``; the audit / quality / split summary files
     and the curves are optional (their sections say "not available"). ``detect_metrics``: the
-    detect runs' full-frame AP files, the first section; ``overlays``: their output folders.
+    detect runs' full-frame AP files, the first section; ``overlays``: their output folders;
+    ``headline_json``: the study's DVC metrics (:func:`headline_metrics`).
     """
     results = _load_json(results_json)
     if results is None:
@@ -858,6 +946,8 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     md = to_markdown(title, [Section("Headline").ul(lines), *sections])
     with store.atomic_file(out_md, "w") as f:
         f.write(md)
+    if headline_json is not None:
+        store.write_json(headline_json, headline_metrics(results, detections))
 
     curves = load_curves(results, curves_dir, top)
     eff = label_efficiency(results)

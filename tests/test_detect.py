@@ -21,6 +21,7 @@ from pipeline.detect import (
     detect_frame,
     detect_frames,
     frame_ap,
+    frame_outcomes,
     iter_frames,
     load_scorer,
     predict_windows,
@@ -294,6 +295,19 @@ def test_frame_ap_equals_hand_computed_values():
     assert math.isnan(frame_ap(dets, labels, ["c"])["ap50"])  # no ball: AP undefined
 
 
+def test_frame_outcomes_count_what_the_overlay_shows():
+    labels = _labels([("a", 100, 100, 10), ("a", 200, 100, 10), ("b", 50, 50, 10)])
+    dets = _dets([("a", 100, 100, 10, 0.9),  # hit
+                  ("a", 101, 100, 10, 0.8),  # the same ball again: its ball is taken -> false positive
+                  ("a", 200, 100, 10, 0.3),  # below the drawing threshold: not shown, not counted
+                  ("c", 20, 20, 5, 0.95)])  # false positive in a frame without a ball
+    got = frame_outcomes(dets, labels, ["a", "b", "c"], threshold=0.5)
+    assert got.to_dict("records") == [
+        {"frame_id": "a", "balls": 2, "hits": 1, "misses": 1, "false_positives": 1},
+        {"frame_id": "b", "balls": 1, "hits": 0, "misses": 1, "false_positives": 0},
+        {"frame_id": "c", "balls": 0, "hits": 0, "misses": 0, "false_positives": 1}]
+
+
 def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained, tmp_path):
     folder = tmp_path / "images"
     folder.mkdir()
@@ -321,6 +335,8 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     assert ids == ["images_alfie_lm_ball_line0001", "images_near-goal", "images_upper_000000"]
     # No wall-clock time in what is written: a re-run writes the same files (dvc.lock stays put).
     assert "seconds" not in per_frame and "frames_per_second" not in (out / "summary.json").read_text()
+    # With labels, each frame's outcome as drawn: one ball each.
+    assert (per_frame["balls"] == 1).all() and (per_frame["hits"] + per_frame["misses"] == 1).all()
     assert result.metrics["ap50"] > 0.5 and result.metrics["balls"] == 3
     assert "full-frame ball AP@0.5" in result.summary().splitlines()[0]  # the headline comes first
     import json

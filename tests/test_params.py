@@ -49,6 +49,7 @@ def test_every_problem_of_every_section_in_one_message(tmp_path, capsys):
     assert main(["--params", str(path), "check-params", "--out", str(tmp_path / "ok.json")]) == 1
     err = capsys.readouterr().err
     assert f"{len(expected)} invalid setting(s)" in err and all(k in err for k in expected)
+    assert "git checkout" in err  # how to undo what a failed `dvc exp run -S` left in params.yaml
     assert not (tmp_path / "ok.json").exists()
 
 
@@ -69,6 +70,15 @@ def test_a_broken_file_is_one_clear_problem(tmp_path, text, message):
     (problem,) = check_file(path)
     assert str(path) in problem and message in problem
     assert "not found" in check_file(tmp_path / "absent.yaml")[0]
+
+
+def test_the_dvc_metrics_are_the_headline_alone():
+    """`dvc metrics show` prints one column per key of every metrics file: only the report's
+    headline is one (results.json and the stage reports are plain outputs)."""
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    declared = [(name, next(iter(m)) if isinstance(m, dict) else m)
+                for name, stage in dvc["stages"].items() for m in stage.get("do", stage).get("metrics", [])]
+    assert declared == [("report", "metrics/headline.json")]
 
 
 def test_check_params_heads_the_dag():

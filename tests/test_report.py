@@ -166,6 +166,7 @@ def test_report_tables_plots_and_page(tmp_path):
         assert not src.startswith(("http", "/")) and cv2.imread(str(page.parent / src)) is not None, src
     text = page.read_text()
     assert "Refinement audit" in text and "kept" in text and "Not available" not in text
+    assert "are left out of the final labels" in text and ": False" not in text  # prose, not a Python literal
 
 
 def test_full_frame_detection_comes_first_with_overlays(tmp_path):
@@ -182,7 +183,18 @@ def test_full_frame_detection_comes_first_with_overlays(tmp_path):
     result = report.write_report(tmp_path / "results.json", tmp_path / "pred.parquet", tmp_path / "splits",
                                  tmp_path / "curves", side / "a.json", side / "q.json", side / "s.json",
                                  tmp_path / "results.md", tmp_path / "plots", tmp_path / "reports" / "index.html",
-                                 detect_metrics=[det / "demo.json", det / "real.json"], overlays=[det / "demo"])
+                                 detect_metrics=[det / "demo.json", det / "real.json"], overlays=[det / "demo"],
+                                 headline_json=tmp_path / "headline.json")
+    # The DVC metrics: a handful of figures, the skipped detect run left out, not hundreds of columns.
+    results = json.loads((tmp_path / "results.json").read_text())
+    top, low = results["summary"]["1"], results["summary"]["0.5"]
+    best = results["best"]["init"]
+    assert json.loads((tmp_path / "headline.json").read_text()) == {
+        "frame_ap50": {"demo-test-frames": 0.4321}, "frame_map": {"demo-test-frames": 0.1234},
+        "best": {"init": best, "f1": round(top[best]["f1"]["mean"], 4), "iou": round(top[best]["iou"]["mean"], 4),
+                 "map": round(top[best]["map_70_95"]["mean"], 4)},
+        "f1": {i: round(top[i]["f1"]["mean"], 4) for i in report.order_inits(top)},
+        "f1_50pct": {i: round(low[i]["f1"]["mean"], 4) for i in report.order_inits(low)}}
     md = result.markdown.read_text(encoding="utf-8")
     headline = md.split("## Headline")[1].split("\n- ")[1]
     assert headline.startswith("Full-frame ball AP@0.5 0.432, mAP@0.70–0.95 0.123 on demo test frames")
@@ -207,6 +219,31 @@ def test_no_random_single_seed_single_fraction_missing_files(tmp_path):
     text = result.html.read_text(encoding="utf-8")
     _parse(result.html)
     assert text.count("Not available") >= 3  # audit, quality, split summary
+
+
+def test_error_bars_stop_at_what_the_metric_can_be():
+    y = np.array([0.9, 0.1, 0.5])
+    err = report._yerr(y, np.array([0.6, -0.3, np.nan]), np.array([1.3, 0.4, np.nan]))
+    np.testing.assert_allclose(err, [[0.3, 0.1, 0.0], [0.1, 0.3, 0.0]])
+    assert report._yerr(y, np.full(3, np.nan), np.full(3, np.nan)) is None  # one seed: no bars
+
+
+def test_overlays_shown_are_a_mix_of_hits_misses_and_false_positives(tmp_path):
+    folder = tmp_path / "demo"
+    (folder / "overlays").mkdir(parents=True)
+    rows = []
+    for i in range(12):  # 0-5: nothing, 6-7: misses, 8-9: hits, 10: hit + false positive, 11: false positive
+        hits, misses, fps = int(i in (8, 9, 10)), int(i in (6, 7)), int(i in (10, 11))
+        rows.append({"frame_id": f"f{i:02d}", "candidates": 5, "balls": hits + misses, "hits": hits,
+                     "misses": misses, "false_positives": fps})
+        cv2.imwrite(str(folder / "overlays" / f"f{i:02d}.png"), np.zeros((4, 4, 3), np.uint8))
+    pd.DataFrame(rows).to_csv(folder / "frames.csv", index=False)
+    items = report.overlay_items([folder], per_folder=4)
+    assert [it["patch_id"] for it in items] == ["f08", "f06", "f10", "f00"]  # hit, miss, false positive, any
+    assert items[2]["caption"] == "demo: f10 (1 hit, 0 misses, 1 false positive)"
+    # Without outcomes (no labels): evenly spread.
+    (folder / "frames.csv").unlink()
+    assert [it["patch_id"] for it in report.overlay_items([folder], per_folder=4)] == ["f00", "f03", "f06", "f09"]
 
 
 def test_formatting():
