@@ -4,7 +4,19 @@ stages:
     desc: Every setting of params.yaml checked (types, ranges, names, unknown sections) before any stage works
     cmd: python -m pipeline check-params --out reports/params/check.json
     deps:
+      - pipeline/check.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/maml.py
+      - pipeline/models
       - pipeline/params.py
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - simulate
       - extract
@@ -27,10 +39,11 @@ stages:
     cmd: python -m pipeline simulate --out data/sim/logs --truth data/sim/truth.parquet
     deps:
       - reports/params/check.json
-      - pipeline/simulate
-      - pipeline/logs/bhuman.py
-      - pipeline/logs/mcap.py
       - pipeline/imaging.py
+      - pipeline/logs
+      - pipeline/schema.py
+      - pipeline/simulate
+      - pipeline/store.py
     params:
       - simulate
     outs:
@@ -60,13 +73,14 @@ stages:
       - reports/params/check.json
       - data/frames
       - data/sim/truth.parquet
-      - pipeline/prelabel.py
-      - pipeline/labelers
       - pipeline/annotations
+      - pipeline/imaging.py
+      - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/plots.py
-      - pipeline/store.py
+      - pipeline/prelabel.py
       - pipeline/schema.py
+      - pipeline/store.py
     params:
       - prelabel
     outs:
@@ -83,9 +97,10 @@ stages:
       - reports/params/check.json
       - data/frames
       - data/labels/pseudo.parquet
+      - pipeline/imaging.py
       - pipeline/patches.py
-      - pipeline/store.py
       - pipeline/schema.py
+      - pipeline/store.py
     params:
       - patches
     outs:
@@ -98,8 +113,13 @@ stages:
       - reports/params/check.json
       - data/frames
       - data/sim/truth.parquet
-      - pipeline/refine.py
       - pipeline/annotations
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/metrics.py
+      - pipeline/refine.py
+      - pipeline/schema.py
+      - pipeline/store.py
     outs:
       - data/sim/refined
 
@@ -111,13 +131,14 @@ stages:
       - data/frames
       - data/labels/pseudo.parquet
       - ${refine.refined}
-      - pipeline/refine.py
       - pipeline/annotations
+      - pipeline/imaging.py
       - pipeline/labelers/base.py
       - pipeline/labelers/from_files.py
       - pipeline/metrics.py
-      - pipeline/store.py
+      - pipeline/refine.py
       - pipeline/schema.py
+      - pipeline/store.py
     params:
       - refine
     outs:
@@ -134,10 +155,11 @@ stages:
       - reports/params/check.json
       - data/frames
       - data/labels/refined
-      - pipeline/split.py
+      - pipeline/imaging.py
       - pipeline/patches.py
-      - pipeline/store.py
       - pipeline/schema.py
+      - pipeline/split.py
+      - pipeline/store.py
     params:
       - patches
       - split
@@ -157,11 +179,15 @@ stages:
       deps:
         - reports/params/check.json
         - data/splits
-        - pipeline/pretrain.py
-        - pipeline/training.py
+        - pipeline/imaging.py
         - pipeline/models
-        - pipeline/pretext
+        - pipeline/patches.py
         - pipeline/plots.py
+        - pipeline/pretext
+        - pipeline/pretrain.py
+        - pipeline/schema.py
+        - pipeline/store.py
+        - pipeline/training.py
       params:
         - train
         - pretext.model
@@ -188,10 +214,16 @@ stages:
     deps:
       - reports/params/check.json
       - data/splits
+      - pipeline/imaging.py
       - pipeline/maml.py
       - pipeline/models
-      - pipeline/training.py
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
       - pipeline/pretrain.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - maml
     outs:
@@ -219,8 +251,15 @@ stages:
       - data/splits
       - models/pretext
       - pipeline/finetune.py
-      - pipeline/training.py
+      - pipeline/imaging.py
       - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - train
       - pretext.model
@@ -245,9 +284,23 @@ stages:
       - reports/params/check.json
       - data/splits
       - models/finetuned
+      - pipeline/annotations
       - pipeline/evaluate.py
+      - pipeline/extract.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/refine.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - finetune.inits
       - finetune.seeds
@@ -268,8 +321,15 @@ stages:
       - data/splits
       - models/pretext
       - pipeline/finetune.py
-      - pipeline/training.py
+      - pipeline/imaging.py
       - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - train
       - pretext.model
@@ -302,8 +362,26 @@ stages:
       - reports/refine/audit.json
       - reports/prelabel/quality.json
       - reports/split/summary.json
-      - pipeline/report.py
+      - pipeline/annotations
+      - pipeline/detect.py
+      - pipeline/evaluate.py
+      - pipeline/extract.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/logs
+      - pipeline/metrics.py
+      - pipeline/models
+      - pipeline/patches.py
       - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/proposals.py
+      - pipeline/refine.py
+      - pipeline/report.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     outs:
       - metrics/results.md:
           cache: false
@@ -328,11 +406,26 @@ stages:
       - data/frames
       - data/splits
       - data/labels/refined
+      - pipeline/annotations
       - pipeline/detect.py
-      - pipeline/proposals.py
-      - pipeline/labelers/classical.py
-      - pipeline/patches.py
+      - pipeline/evaluate.py
+      - pipeline/export.py
+      - pipeline/extract.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/logs
       - pipeline/metrics.py
+      - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/proposals.py
+      - pipeline/refine.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - detect
       - patches.ball_share
@@ -351,12 +444,26 @@ stages:
       - reports/params/check.json
       - metrics/results.json
       - models/finetuned
+      - pipeline/annotations
       - pipeline/detect.py
-      - pipeline/proposals.py
-      - pipeline/labelers/classical.py
-      - pipeline/patches.py
+      - pipeline/evaluate.py
+      - pipeline/export.py
+      - pipeline/extract.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/logs
       - pipeline/metrics.py
+      - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/proposals.py
       - pipeline/refine.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - detect
       - patches.ball_share
@@ -380,8 +487,26 @@ stages:
       - models/final
       - reports/detect/metrics.json
       - reports/detect/real.json
+      - pipeline/annotations
+      - pipeline/detect.py
+      - pipeline/evaluate.py
       - pipeline/export.py
+      - pipeline/extract.py
+      - pipeline/finetune.py
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/logs
+      - pipeline/metrics.py
       - pipeline/models
+      - pipeline/patches.py
+      - pipeline/plots.py
+      - pipeline/pretext
+      - pipeline/pretrain.py
+      - pipeline/proposals.py
+      - pipeline/refine.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
     params:
       - export
     outs:

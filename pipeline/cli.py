@@ -252,7 +252,7 @@ def _export(args: argparse.Namespace) -> None:
 
 def _check_params(args: argparse.Namespace) -> None:
     from pipeline import store
-    from pipeline.params import SECTIONS, check_file
+    from pipeline.check import SECTIONS, check_file
 
     problems = check_file(args.params)
     if problems:

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from pipeline.cli import main
-from pipeline.params import SECTIONS, check_file
+from pipeline.check import SECTIONS, check_file
 
 ROOT = Path(__file__).resolve().parents[1]
 
