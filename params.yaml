@@ -38,6 +38,7 @@ patches:
   share_jitter: 0.3
   offset_jitter: 0.2     # ball centre shift from the patch centre (fraction of the side)
   positives_per_ball: 4  # jittered windows per labelled ball: labels are scarce, crops are free
+  edge_share: 0.125      # of those, with the ball centre 0.05-0.3 side from an edge: balls cut by the frame border
   negatives_per_frame: 8
   hard_fraction: 0.5     # negatives at robots' feet, then ball-like blobs: line crossings, spots, posts
   max_overlap: 0.05
@@ -126,7 +127,8 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   # A budget in optimizer steps, the same for every label fraction and initialisation; the last
   # epoch's weights (a small val split is a noisy judge of the best epoch).
   # The demo's budget fits its 15 minutes; real frames want more (the README's recipe: 1500).
-  train: {steps: 500, early_stopping: 0, keep: last}
+  # lr 0.006, 3x the pretext tasks': measured on benchmarks/real_frames.py (README).
+  train: {steps: 500, early_stopping: 0, keep: last, lr: 0.006}
 
 detect:                  # full-frame detection with the patch model
   proposals: classical   # classical (blob + circle evidence on the field) or sliding (dense, slow baseline)

@@ -36,6 +36,9 @@ class PatchesConfig:
     share_jitter: float = 0.3  # relative spread of that share (uniform, +-)
     offset_jitter: float = 0.2  # ball centre shift from the patch centre, fraction of the side (+-)
     positives_per_ball: int = 4  # jittered windows per labelled ball (labels are scarce, crops are free)
+    # Share of those windows with the ball's centre near an edge (EDGE_BAND of the side from it),
+    # as a ball cut by the frame border sits in the window detect gives it (moved inside the frame).
+    edge_share: float = 0.0
     negatives_per_frame: int = 8
     hard_fraction: float = 0.5  # share of negatives taken at robots' feet and ball-like blobs
     max_overlap: float = 0.05  # a negative may cover at most this share of a labelled ball's box
@@ -52,6 +55,8 @@ class PatchesConfig:
             problems.append(f"share_jitter: must be in [0, 1), got {self.share_jitter}")
         if not 0 <= self.offset_jitter <= 0.5:
             problems.append(f"offset_jitter: must be in [0, 0.5], got {self.offset_jitter}")
+        if not 0 <= self.edge_share <= 1:
+            problems.append(f"edge_share: must be in [0, 1], got {self.edge_share}")
         if not 1 <= self.positives_per_ball <= 32:
             problems.append(f"positives_per_ball: must be in 1..32, got {self.positives_per_ball}")
         if self.negatives_per_frame < 0:
@@ -102,6 +107,7 @@ def _crop(rgb: np.ndarray, x0: float, y0: float, side: float, size: int) -> np.n
 
 
 CENTRE_MARGIN = 0.05  # a positive's ball centre lies at least this far (share of the side) inside its patch
+EDGE_BAND = (CENTRE_MARGIN, 0.3)  # patches.edge_share: the ball centre this far from the window's edge
 
 
 def _window_inside(cx: float, cy: float, side: float, width: int, height: int) -> tuple[float, float]:
@@ -247,6 +253,10 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
             share = config.ball_share * (1 + rng.uniform(-config.share_jitter, config.share_jitter))
             side = 2 * r / share
             dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
+            if config.edge_share and rng.uniform() < config.edge_share:  # no draws when off: same patches
+                edge, depth = rng.integers(4), rng.uniform(*EDGE_BAND)
+                shift = (0.5 - depth) * side * (1 if edge % 2 == 0 else -1)  # left / top: window moves on
+                dx, dy = (shift, dy) if edge < 2 else (dx, shift)
             x0, y0 = ball_window(cx, cy, side, width, height, (dx, dy))
             rows.append({**base, "patch_id": f"{meta['frame_id']}_positive_{i * config.positives_per_ball + k}",
                          "label": 1, "kind": "positive", "x": (cx - x0) / side, "y": (cy - y0) / side, "r": r / side,

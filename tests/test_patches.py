@@ -89,6 +89,29 @@ def test_every_ball_gives_positives_per_ball_jittered_windows():
             assert m["window_x"] + m["x"] * side == pytest.approx(cx) and m["r"] * side == pytest.approx(r)
 
 
+def test_edge_windows_hold_the_ball_centre_near_one_edge_and_off_they_change_nothing():
+    ball = (300.0, 200.0, 20.0)
+    rgb = ball_frame(*ball)
+    rows = frame_cut(rgb, label_rows([ball]), PatchesConfig(positives_per_ball=32, negatives_per_frame=0,
+                                                            edge_share=1.0), np.random.default_rng(2))
+    edges = []
+    for m in rows:
+        assert m["window_x"] + m["x"] * m["window_size"] == pytest.approx(ball[0])  # (x, y, r) still true
+        distance = {"left": m["x"], "right": 1 - m["x"], "top": m["y"], "bottom": 1 - m["y"]}
+        edge = min(distance, key=distance.get)
+        assert 0.05 - 1e-9 <= distance[edge] <= 0.3 + 1e-9, m
+        edges.append(edge)
+    assert set(edges) == {"left", "right", "top", "bottom"}
+    # edge_share 0 draws no extra random numbers (one share, two offsets per window), so the
+    # patches of a study without it stay exactly what they were; the centres stay within +-0.2.
+    rng = np.random.default_rng(3)
+    off = frame_cut(rgb, label_rows([ball]), PatchesConfig(positives_per_ball=4, negatives_per_frame=0), rng)
+    reference = np.random.default_rng(3)
+    reference.uniform(size=3 * 4)
+    assert rng.uniform() == reference.uniform()
+    assert all(0.3 - 1e-9 <= r["x"] <= 0.7 + 1e-9 and 0.3 - 1e-9 <= r["y"] <= 0.7 + 1e-9 for r in off)
+
+
 def test_hard_negatives_start_at_robots_feet_and_keep_off_the_ball():
     rgb = ball_frame(500.0, 300.0, 12.0)
     labels = label_rows([(500.0, 300.0, 12.0)])
