@@ -38,7 +38,7 @@ def test_pretrain_killed_after_an_epoch_resumes_to_the_uninterrupted_checkpoint(
     assert saved["epoch"] == 1  # killed in the second epoch
     assert snapshot(part / "edge.pt", part / "edge.png") == previous
 
-    resumed = run(_pretrain("part"), repo)
+    resumed = run([a for a in _pretrain("part") if a != "--quiet"], repo)  # --quiet: warnings only
     # It resumed from the killed run's state (the CLI logs it), it did not start over.
     assert "resuming edge from epoch 1" in resumed.stderr, resumed.stderr[-2000:]
     assert_same(load(whole / "edge.pt"), load(part / "edge.pt"))
