@@ -254,7 +254,9 @@ def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectCon
 @dataclass
 class DetectResult:
     detections: pd.DataFrame  # schema.DETECTIONS
-    frames: pd.DataFrame  # one row per frame: frame_id, source, camera, width, height, candidates, detections, ms
+    # One row per frame: frame_id, source, camera, timestamp_ns, original_name (an image file's
+    # path in its folder), width, height, candidates, detections, seconds (not written to files).
+    frames: pd.DataFrame
     generator: str
     problems: list[str] = field(default_factory=list)
     metrics: dict | None = None  # frame_ap, when labels were given
@@ -307,14 +309,16 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
             columns=schema.DETECTIONS.names)
         tables.append(table)
         rows.append({"frame_id": meta["frame_id"], "source": meta.get("source", ""), "camera": meta.get("camera", ""),
+                     "timestamp_ns": meta.get("timestamp_ns"),
+                     "original_name": meta["original_name"] if isinstance(meta.get("original_name"), str) else "",
                      "width": width, "height": height, "candidates": len(windows), "detections": len(table),
                      "seconds": seconds})
         if on_frame is not None:
             on_frame(meta, rgb, table)
     detections = (pd.concat(tables, ignore_index=True) if tables
                   else pd.DataFrame(columns=schema.DETECTIONS.names))
-    frames_table = pd.DataFrame(rows, columns=["frame_id", "source", "camera", "width", "height", "candidates",
-                                               "detections", "seconds"])
+    frames_table = pd.DataFrame(rows, columns=["frame_id", "source", "camera", "timestamp_ns", "original_name",
+                                               "width", "height", "candidates", "detections", "seconds"])
     return DetectResult(detections, frames_table, name)
 
 

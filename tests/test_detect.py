@@ -333,6 +333,7 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     assert list(per_frame["frame_id"]) == ids and (per_frame["candidates"] > 0).all()
     # An image folder's frames are named by their files (a person checking a miss opens that file).
     assert ids == ["images_alfie_lm_ball_line0001", "images_near-goal", "images_upper_000000"]
+    assert list(per_frame["original_name"]) == ["alfie_lm_ball_line0001.jpg", "near goal.png", "upper_000000.png"]
     # No wall-clock time in what is written: a re-run writes the same files (dvc.lock stays put).
     assert "seconds" not in per_frame and "frames_per_second" not in (out / "summary.json").read_text()
     # With labels, each frame's outcome as drawn: one ball each.
@@ -349,6 +350,11 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(),
                        frame_ids=ids[:2], progress=False)
     assert list(again.frames["frame_id"]) == ids[:2]
+    # The store's frames keep their file names and capture times in frames.csv.
+    stored = pd.read_csv(tmp_path / "out2" / "frames.csv")
+    assert list(stored["original_name"]) == ["alfie_lm_ball_line0001.jpg", "near goal.png"]
+    index = store.FramesStore(tmp_path / "frames").index.set_index("frame_id")
+    assert list(stored["timestamp_ns"]) == [int(index.loc[i, "timestamp_ns"]) for i in ids[:2]]
     a = result.detections[result.detections["frame_id"].isin(ids[:2])].reset_index(drop=True)
     pd.testing.assert_frame_equal(a, again.detections.reset_index(drop=True))
 
