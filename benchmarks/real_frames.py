@@ -50,9 +50,13 @@ from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, TorchScorer, detect_frames, frame_ap, iter_frames  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
+from pipeline.maml import load_config as maml_config  # noqa: E402
+from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
 from pipeline.patches import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
 from pipeline.proposals import DetectConfig  # noqa: E402
+from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
+from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.refine import RefineConfig  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
 from pipeline.training import PatchData  # noqa: E402
@@ -61,7 +65,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 PATCH = 32
 # What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
-REAL_RECIPE = ("finetune.train.steps=1500",)
+REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]")
 PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 FRAME_METRICS = ("frame_ap50", "frame_map_70_95")
 
@@ -188,10 +192,9 @@ def _set(params: dict, override: str) -> None:
     node[last] = yaml.safe_load(value)
 
 
-def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups, seed: int, tmp: Path):
-    """The deployed detector (random init) trained as ``dvc repro`` trains it: the final stage's
-    model, on the patches of every split in ``finetune.final_splits`` (here train and val: the
-    fold's test frames are the test set)."""
+def fold_data(params_path: Path, train_ids, frames, index, labels, groups) -> tuple[pd.DataFrame, PatchData]:
+    """The patches of a fold's training frames as the patches and split stages cut and deal
+    them: (the cut table, PatchData with a train / val split by whole sequences)."""
     patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     split_config = build(SplitConfig, load_section(params_path, "split"), "split")
     by_frame, robots = frame_balls(labels), frame_robots(labels)
@@ -214,10 +217,30 @@ def pipeline_recipe(params_path: Path, train_ids, frames, index, labels, groups,
     val_share = fractions["val"] / (fractions["train"] + fractions["val"])
     split_of = assign(group_table, {"train": 1 - val_share, "val": val_share, "test": 0.0}, split_config.seed)
     splits = per["group"].map(lambda g: "val" if split_of[g] == "val" else "train").to_numpy()
-    data = PatchData.from_table(table, splits)
+    return table, PatchData.from_table(table, splits)
+
+
+def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: PatchData, pretext_dir: Path) -> None:
+    """``pretext_dir/<init>.pt`` as stage ``pretrain@<init>`` or ``maml`` makes it, on the fold's
+    train / val patches (once per fold: the study pretrains once and fine-tunes per seed)."""
+    out = pretext_dir / f"{init}.pt"
+    if init == finetune_stage.RANDOM or out.is_file():
+        return
+    if init == "maml":
+        maml_stage(pretext_dir, out, pretext_dir / "maml.csv", None, maml_config(params_path), progress=False,
+                   data=data, table=table)
+    else:
+        pretrain(pretext_dir, init, out, pretext_dir / f"{init}.csv", pretext_dir / f"{init}.png",
+                 pretrain_config(params_path, init), progress=False, data=data)
+
+
+def pipeline_recipe(params_path: Path, data: PatchData, init: str, seed: int, pretext_dir: Path, tmp: Path):
+    """The deployed detector trained as ``dvc repro`` trains it from ``init``: the final stage's
+    model, on the patches of every split in ``finetune.final_splits`` (here train and val: the
+    fold's test frames are the test set)."""
     config, train_config, model_config = finetune_stage.load_config(params_path)
-    finetune_stage.finetune(tmp, finetune_stage.RANDOM, seed, tmp / "models", tmp / "curves", config, train_config,
-                            model_config, progress=False, data=data, final=True)
+    finetune_stage.finetune(tmp, init, seed, tmp / "models", tmp / "curves", config, train_config, model_config,
+                            pretext_dir=pretext_dir, progress=False, data=data, final=True)
     ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.FINAL}.pt")
     detector = BallDetector(ckpt.config)
     load_into_detector(detector, ckpt)
@@ -310,6 +333,30 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145}  # Student's t, 97.5 %, by degrees of freedom
+
+
+def versus_random(rows: list[dict]) -> str:
+    """Each initialisation minus random on the same fold and seed: mean ± 95% half-width over the
+    pairs; † where the interval excludes 0 (a difference beyond the fold-and-seed spread)."""
+    table = pd.DataFrame(rows)
+    table = table[table["recipe"].str.startswith("pipeline")]
+    base = table[table["recipe"] == "pipeline"].set_index(["fold", "seed"])
+    columns = [c for c in ("f1", "iou", "map_70_95", *FRAME_METRICS) if c in table]
+    lines = ["| init − random | pairs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for recipe, part in table[table["recipe"] != "pipeline"].groupby("recipe", sort=False):
+        diff = part.set_index(["fold", "seed"])[columns] - base.loc[part.set_index(["fold", "seed"]).index, columns]
+        cells = []
+        for c in columns:
+            d = diff[c].to_numpy()
+            half = T975.get(len(d) - 1, 1.96) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else math.nan
+            mark = " †" if len(d) > 1 and abs(d.mean()) > half else ""
+            cells.append(f"{d.mean():+.3f} ± {half:.3f}{mark}")
+        lines.append(f"| {recipe.removeprefix('pipeline ')} | {len(diff)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="images/ and labels/ (YOLO) of real frames")
@@ -320,6 +367,9 @@ def main(argv=None) -> int:
     parser.add_argument("--only-folds", type=int, nargs="*", help="run these folds (0-based) of --folds only")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")
+    parser.add_argument("--inits", nargs="+", default=[finetune_stage.RANDOM], metavar="INIT",
+                        help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
+                             "(each pretrained on the fold's training frames; compared with random per fold)")
     parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args(argv)
@@ -350,9 +400,19 @@ def main(argv=None) -> int:
                 continue
             train_ids = [f for f in index["frame_id"] if f not in set(test_ids)]
             patches = protocol_patches(frames, labels, test_ids, seed=12345)
+            table, data = fold_data(params_path, train_ids, frames, index, labels, groups)
+            pretext_dir = Path(tmp) / f"fold{k}-pretext"
+            pretext_dir.mkdir()
+            for init in args.inits:
+                t0 = time.perf_counter()
+                initialisation(params_path, init, table, data, pretext_dir)
+                if init != finetune_stage.RANDOM:
+                    print(f"fold {k} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
             for seed in args.seeds:
-                recipes = [("pipeline", lambda s=seed, k=k: pipeline_recipe(
-                    params_path, train_ids, frames, index, labels, groups, s, Path(tmp) / f"fold{k}-{s}"))]
+                recipes = [("pipeline" if init == finetune_stage.RANDOM else f"pipeline {init}",
+                            lambda s=seed, k=k, i=init: pipeline_recipe(params_path, data, i, s, pretext_dir,
+                                                                        Path(tmp) / f"fold{k}-{i}-{s}"))
+                           for init in args.inits]
                 if not args.no_reference:
                     recipes.append(("reference", lambda s=seed: reference_recipe(train_ids, frames, labels, s)))
                 for name, train in recipes:
@@ -368,6 +428,9 @@ def main(argv=None) -> int:
                           f"{cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]", flush=True)
         print()
         print(summary_table(rows))
+        if len(args.inits) > 1 and finetune_stage.RANDOM in args.inits:
+            print()
+            print(versus_random(rows))
         print(f"\n{time.perf_counter() - started:.0f} s in all")
     return 0
 
