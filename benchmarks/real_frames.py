@@ -50,6 +50,7 @@ from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, TorchScorer, detect_frames, frame_ap, iter_frames  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
+from pipeline.evaluate import interval  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
@@ -333,10 +334,6 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-        11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145}  # Student's t, 97.5 %, by degrees of freedom
-
-
 def versus_random(rows: list[dict]) -> str:
     """Each initialisation minus random on the same fold and seed: mean ± 95% half-width over the
     pairs; † where the interval excludes 0 (a difference beyond the fold-and-seed spread)."""
@@ -349,10 +346,9 @@ def versus_random(rows: list[dict]) -> str:
         diff = part.set_index(["fold", "seed"])[columns] - base.loc[part.set_index(["fold", "seed"]).index, columns]
         cells = []
         for c in columns:
-            d = diff[c].to_numpy()
-            half = T975.get(len(d) - 1, 1.96) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else math.nan
-            mark = " †" if len(d) > 1 and abs(d.mean()) > half else ""
-            cells.append(f"{d.mean():+.3f} ± {half:.3f}{mark}")
+            iv = interval(diff[c].tolist())  # the study's own t-interval (pipeline.evaluate)
+            mark = " †" if iv["lo"] > 0 or iv["hi"] < 0 else ""  # NaN for a single pair: never marked
+            cells.append(f"{iv['mean']:+.3f} ± {(iv['hi'] - iv['lo']) / 2:.3f}{mark}")
         lines.append(f"| {recipe.removeprefix('pipeline ')} | {len(diff)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
