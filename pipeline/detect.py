@@ -437,22 +437,16 @@ def frame_outcomes(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: It
     circle IoU >= ``iou``; so a person (and the report) can go straight to the frames that fail."""
     truth = label_circles(labels)
     det = detections[detections["score"] >= threshold]
-    det_by = {k: g.sort_values("score", ascending=False, kind="stable") for k, g in det.groupby("frame_id")}
+    det_by = {k: g for k, g in det.groupby("frame_id")}
     tru_by = {k: g[["cx", "cy", "r"]].to_numpy(np.float64) for k, g in truth.groupby("frame_id")}
     rows = []
     for frame_id in frame_ids:
-        d = det_by.get(frame_id)
-        pred = np.zeros((0, 3)) if d is None else d[["cx", "cy", "r"]].to_numpy(np.float64)
+        d = det_by.get(frame_id, det.iloc[:0])
         true = tru_by.get(frame_id, np.zeros((0, 3)))
-        ious = metrics.circle_iou(pred, true)
-        taken = np.zeros(len(true), bool)
-        for row in ious:  # highest score first
-            free = np.flatnonzero(~taken & (row >= iou))
-            if len(free):
-                taken[free[np.argmax(row[free])]] = True
-        hits = int(taken.sum())
-        rows.append({"frame_id": frame_id, "balls": len(true), "hits": hits, "misses": len(true) - hits,
-                     "false_positives": len(pred) - hits})
+        hits, false_positives, misses = metrics.match_counts(d[["cx", "cy", "r"]].to_numpy(np.float64),
+                                                             d["score"].to_numpy(), true, iou, metrics.circle_iou)
+        rows.append({"frame_id": frame_id, "balls": len(true), "hits": hits, "misses": misses,
+                     "false_positives": false_positives})
     return pd.DataFrame(rows, columns=["frame_id", "balls", "hits", "misses", "false_positives"])
 
 

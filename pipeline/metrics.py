@@ -31,13 +31,17 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> list[int]:
     return keep
 
 
-def match_counts(pred: np.ndarray, scores: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> tuple[int, int, int]:
-    """Greedy matching by score (as COCO does): true positives, false positives, false negatives."""
-    pred = np.asarray(pred, np.float64).reshape(-1, 4)
-    truth = np.asarray(truth, np.float64).reshape(-1, 4)
+def match_counts(pred: np.ndarray, scores: np.ndarray, truth: np.ndarray, iou: float = 0.5,
+                 iou_fn=None) -> tuple[int, int, int]:
+    """Greedy matching by score (as COCO does): true positives, false positives, false negatives.
+    Boxes (x1, y1, x2, y2) by default; ``iou_fn=circle_iou`` for circles (cx, cy, r)."""
+    iou_fn = iou_fn or box_iou
+    width = 3 if iou_fn is circle_iou else 4
+    pred = np.asarray(pred, np.float64).reshape(-1, width)
+    truth = np.asarray(truth, np.float64).reshape(-1, width)
     if len(truth) == 0:
         return 0, len(pred), 0
-    ious = box_iou(pred, truth)
+    ious = iou_fn(pred, truth)
     taken = np.zeros(len(truth), bool)
     tp = 0
     for i in sorted(range(len(pred)), key=lambda k: (-float(scores[k]), k)):
