@@ -7,13 +7,17 @@ stages:
       - pipeline/check.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/labelers
       - pipeline/maml.py
+      - pipeline/metrics.py
       - pipeline/models
       - pipeline/params.py
       - pipeline/patches.py
       - pipeline/plots.py
       - pipeline/pretext
       - pipeline/pretrain.py
+      - pipeline/proposals.py
+      - pipeline/proposer.py
       - pipeline/schema.py
       - pipeline/store.py
       - pipeline/training.py
@@ -28,6 +32,7 @@ stages:
       - train
       - maml
       - finetune
+      - proposer
       - detect
       - export
     outs:
@@ -348,8 +353,10 @@ stages:
       --quality reports/prelabel/quality.json --split-summary reports/split/summary.json
       --markdown metrics/results.md --plots metrics/plots --html reports/index.html --headline metrics/headline.json
       --detect reports/detect/metrics.json reports/detect/real.json --overlays reports/detect/demo reports/detect/real
+      --coverage reports/proposer/coverage.json
     deps:
       - reports/params/check.json
+      - reports/proposer/coverage.json
       - metrics/results.json
       - reports/detect/metrics.json
       - reports/detect/real.json
@@ -393,6 +400,45 @@ stages:
       - metrics/headline.json:
           cache: false
 
+  proposer:
+    desc: The ball proposer (whole frame -> where balls are) trained on the train split's frames; candidate coverage, learned against classical
+    cmd: >-
+      python -m pipeline proposer --frames data/frames --labels data/labels/refined/labels.parquet
+      --manifest data/splits/manifest.csv --out models/proposer.pt --curves metrics/proposer.csv
+      --report reports/proposer/coverage.json --resume
+    deps:
+      - reports/params/check.json
+      - data/frames
+      - data/labels/refined
+      - data/splits
+      - pipeline/imaging.py
+      - pipeline/labelers
+      - pipeline/metrics.py
+      - pipeline/models
+      - pipeline/patches.py
+      - pipeline/proposals.py
+      - pipeline/proposer.py
+      - pipeline/schema.py
+      - pipeline/store.py
+      - pipeline/training.py
+    params:
+      - train
+      - proposer
+      - detect.max_candidates
+      - detect.learned_scales
+      - detect.classical_scales
+      - patches.ball_share
+      - patches.share_jitter
+    outs:
+      - models/proposer.pt
+      - reports/proposer/coverage.json:
+          cache: false
+    plots:
+      - metrics/proposer.csv:
+          cache: false
+          x: epoch
+          y: val_loss
+
   detect-demo:
     desc: Full-frame detection with the chosen model on the demo's test-split frames; overlays and full-frame AP
     cmd: >-
@@ -401,6 +447,7 @@ stages:
       --out reports/detect/demo --draw --metrics reports/detect/metrics.json --name "test split"
     deps:
       - reports/params/check.json
+      - models/proposer.pt
       - metrics/results.json
       - models/finetuned
       - data/frames
@@ -442,6 +489,7 @@ stages:
       --name "${detect.real_name}" --skip-missing
     deps:
       - reports/params/check.json
+      - models/proposer.pt
       - metrics/results.json
       - models/finetuned
       - pipeline/annotations

@@ -130,8 +130,17 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   # lr 0.006, 3x the pretext tasks': measured on benchmarks/real_frames.py (README).
   train: {steps: 500, early_stopping: 0, keep: last, lr: 0.006}
 
+proposer:                # the network that proposes ball candidates on whole frames (detect.proposals: learned)
+  input_size: [320, 240] # (width, height) every frame is resized to: a quarter of the upper camera
+  splits: [train]        # frames it learns from (every labelled ball); validated on val
+  zoom: [0.3, 1.5]       # augmentation: zoom range; below 1 makes far balls of near ones
+  reg_weight: 1.0        # L1 of centre offset and log radius against the focal loss
+  train: {steps: 800, batch_size: 16, lr: 0.003, early_stopping: 0, keep: last, fused_kernels: false}
+
 detect:                  # full-frame detection with the patch model
-  proposals: classical   # classical (blob + circle evidence on the field) or sliding (dense, slow baseline)
+  proposals: learned     # learned (the proposer stage's network), classical (blob + circle evidence) or sliding (dense, slow)
+  proposer: models/proposer.pt   # learned: the proposer checkpoint
+  learned_scales: [0.8, 1.25]    # learned: window side x (2 r / patches.ball_share) around each proposed ball
   classical_scales: [0.8, 1.25, 2.0]   # window side x (2 r / patches.ball_share) around each blob
   max_candidates: 48     # classical windows per frame (strongest blobs first)
   sliding_scales: [0.05, 0.1, 0.2, 0.4]  # sliding window side / frame height (24..192 px at 480)

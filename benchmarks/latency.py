@@ -6,8 +6,14 @@ Per-patch latency of the exported ONNX model in ONNX Runtime (intra_op = inter_o
 graph optimisation ORT_ENABLE_ALL, and ORT_ENABLE_BASIC for comparison) at batch 1 and 16 (the
 number of candidates in a typical frame), beside the same model in eager PyTorch
 (torch.set_num_threads(1)) in the same run; then full-frame ``detect`` frames/s on 640x480
-simulated frames (``pipeline.simulate.render``, as benchmarks/prelabel.py) with both candidate
-generators. Target (issue 8): under 0.2 ms per patch at batch 16 on one thread.
+simulated frames (``pipeline.simulate.render``, as benchmarks/prelabel.py) with each candidate
+generator, and the share of each frame's time its candidates take (the rest: crops, the model,
+re-centring, NMS). Targets: under 0.2 ms per patch at batch 16, and the whole detect path at
+30 frames/s or more, on one thread.
+
+The learned generator runs the proposer of ``--proposer`` (default ``models/proposer.pt`` where
+a ``dvc repro`` made it, else a randomly initialised one: the same network and cost; its random
+peaks only change how many detections are re-centred).
 
 Without --model / --checkpoint the model is exported on the fly from a randomly initialised
 detector (same graph, same cost: latency does not depend on the weights). Each figure is the
@@ -34,7 +40,8 @@ import torch  # noqa: E402
 
 from pipeline.detect import DetectConfig, OnnxScorer, detect_frames  # noqa: E402
 from pipeline.export import load_detector, onnx_bytes  # noqa: E402
-from pipeline.models import BallDetector, ModelConfig  # noqa: E402
+from pipeline.models import BallDetector, BallProposer, ModelConfig, load_proposer  # noqa: E402
+from pipeline.proposals import LearnedProposals, make_generator  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
 
 TARGET_MS = 0.2
@@ -77,6 +84,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="detector checkpoint for the PyTorch side (and the export)")
     parser.add_argument("--frames", type=int, default=24, help="640x480 frames for the detect figures")
     parser.add_argument("--repeat", type=int, default=5, help="timed loops per figure; the fastest counts")
+    parser.add_argument("--proposer", default="models/proposer.pt",
+                        help="proposer checkpoint of the learned candidates (default: %(default)s where it exists)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -131,18 +140,33 @@ def main() -> None:
     scorer = OnnxScorer(model, threads=1)
     print(f"\nfull-frame detect on {len(images)} simulated 640x480 frames, ONNX Runtime, 1 thread "
           "(candidates + crops + model + NMS; frames already decoded)")
-    print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9}")
-    for generator in ("classical", "sliding"):
-        config = DetectConfig(proposals=generator, batch_size=256 if generator == "sliding" else 64)
-        subset = images if generator == "classical" else images[: max(2, len(images) // 6)]
-        detect_frames(scorer, list(zip(metas, subset))[:1], config)  # warm-up
-        best, result = math.inf, None
+    if Path(args.proposer).is_file():
+        proposer, origin = load_proposer(args.proposer)[0], args.proposer
+    else:
+        torch.manual_seed(0)
+        proposer, origin = BallProposer().eval(), "a randomly initialised proposer"
+    print(f"(learned: {origin})")
+    print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
+          f"{'share':>6}")
+    for name in ("learned", "classical", "sliding"):
+        config = DetectConfig(proposals=name, batch_size=256 if name == "sliding" else 64)
+        generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
+                     if name == "learned" else make_generator(config))
+        subset = images if name != "sliding" else images[: max(2, len(images) // 6)]
+        detect_frames(scorer, list(zip(metas, subset))[:1], config, generator=generator)  # warm-up
+        best, best_candidates, result = math.inf, math.inf, None
         for _ in range(min(args.repeat, 3)):
             start = time.perf_counter()
-            result = detect_frames(scorer, zip(metas, subset), config)
+            result = detect_frames(scorer, zip(metas, subset), config, generator=generator)
             best = min(best, time.perf_counter() - start)
+            start = time.perf_counter()
+            for rgb in subset:
+                generator(rgb)
+            best_candidates = min(best_candidates, time.perf_counter() - start)
         n = len(subset)
-        print(f"{generator:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f}")
+        mark = "  (target >= 30: " + ("met)" if n / best >= 30 else "MISSED)") if name != "sliding" else ""
+        print(f"{name:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f} "
+              f"{best_candidates / n * 1e3:>13.1f} {best_candidates / best:>6.0%}{mark}")
     tmp.cleanup()
 
 

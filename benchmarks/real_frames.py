@@ -2,6 +2,7 @@
 
     python benchmarks/real_frames.py [--data ../shared/data/spl-roboeireann] [--folds 5] [--seeds 0 1]
                                      [-S section.key=value ...] [--no-reference] [--no-detect]
+                                     [--candidates-only]
 
 Grouped k-fold over the labelled frames (grouped by sequence, the image name without its trailing
 number: no sequence is in both the training and the test frames of a fold). Per fold and seed,
@@ -24,6 +25,12 @@ mean circle IoU, patch AP@0.5 and mAP@0.70:0.95 (``pipeline.metrics.summarize``)
 ``detect`` on the test frames (the configured proposals, NMS, re-centring): AP@0.5 and
 mAP@0.70:0.95 (``pipeline.detect.frame_ap``). Prints each fold and the mean and spread (sd over
 fold x seed runs).
+
+Per fold the proposer is trained as stage ``proposer`` trains it, on the fold's training frames
+(its train / val frames those of the patches), and both candidate generators are scored on the
+test frames: coverage (a window holds the ball's centre at a trained scale,
+``pipeline.metrics.window_coverage``) per radius bin and cause of miss, pooled over the folds.
+With ``detect.proposals: learned`` both recipes' full-frame detection uses the fold's proposer.
 """
 
 from __future__ import annotations
@@ -55,12 +62,14 @@ from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
 from pipeline.patches import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
-from pipeline.proposals import DetectConfig  # noqa: E402
+from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals  # noqa: E402
+from pipeline.proposer import coverage, frame_circles, train_proposer  # noqa: E402
+from pipeline.proposer import load_config as proposer_config  # noqa: E402
 from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.refine import RefineConfig  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
-from pipeline.training import PatchData  # noqa: E402
+from pipeline.training import FrameData, PatchData  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
@@ -165,8 +174,10 @@ def protocol_patches(frames: dict[str, np.ndarray], labels: pd.DataFrame, frame_
     return (np.stack(images), np.array(label, np.int64), np.array(xyr, np.float64).reshape(-1, 3))
 
 
-def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_share: float, detect: bool) -> dict:
-    """Patch metrics on the protocol's patches, and full-frame AP of ``detect`` on the test frames."""
+def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_share: float, detect: bool,
+          generator=None) -> dict:
+    """Patch metrics on the protocol's patches, and full-frame AP of ``detect`` on the test frames
+    (candidates from ``generator``, else the configured generator)."""
     images, label, true_xyr = patches
     prob, xyr = [], []
     for start in range(0, len(images), 512):
@@ -177,7 +188,8 @@ def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_
     out = {k: out[k] for k in PATCH_METRICS}
     if detect:
         result = detect_frames(scorer, ((m, frames[m["frame_id"]]) for m in
-                                        ({"frame_id": f} for f in test_ids)), config, ball_share=ball_share)
+                                        ({"frame_id": f} for f in test_ids)), config, generator=generator,
+                               ball_share=ball_share)
         ap = frame_ap(result.detections, labels[labels["frame_id"].isin(test_ids)], test_ids)
         out["frame_ap50"], out["frame_map_70_95"] = ap["ap50"], ap["map_70_95"]
     return out
@@ -219,6 +231,41 @@ def fold_data(params_path: Path, train_ids, frames, index, labels, groups) -> tu
     split_of = assign(group_table, {"train": 1 - val_share, "val": val_share, "test": 0.0}, split_config.seed)
     splits = per["group"].map(lambda g: "val" if split_of[g] == "val" else "train").to_numpy()
     return table, PatchData.from_table(table, splits)
+
+
+def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frames, labels, out: Path):
+    """The proposer as stage ``proposer`` trains it, on the fold's training frames with the same
+    train / val frames as the patches (``proposer.splits`` of train and val; test is the fold's)."""
+    params, train_config = proposer_config(params_path)
+    split_of = dict(zip(table["frame_id"], data.splits))
+    ids = sorted(split_of)
+    frame_data = FrameData.from_frames(((f, frames[f]) for f in ids), frame_circles(labels),
+                                       tuple(params.input_size))
+    return train_proposer(frame_data, np.array([split_of[f] for f in ids]), params, train_config, out,
+                          progress=False)
+
+
+def coverage_table(rows: list[dict]) -> str:
+    """Candidate coverage pooled over folds, per generator: overall, per radius bin, causes of miss."""
+    lines = []
+    for name in dict.fromkeys(r["generator"] for r in rows):
+        mine = [r for r in rows if r["generator"] == name]
+        balls = sum(r["balls"] for r in mine)
+        covered = sum(r["covered"] for r in mine)
+        bins = {}
+        for r in mine:
+            for k, v in r["by_radius"].items():
+                b = bins.setdefault(k, [0, 0])
+                b[0] += v["covered"]
+                b[1] += v["balls"]
+        if not lines:
+            lines = ["| candidates | windows / frame | coverage | " + " | ".join(f"radius {k}" for k in bins)
+                     + " | wrong scale | no window |", "|---|---|---|" + "---|" * (len(bins) + 2)]
+        windows = np.mean([r["windows_per_frame"] for r in mine])
+        cells = " | ".join(f"{c / n:.3f} ({n})" if n else "–" for c, n in bins.values())
+        lines.append(f"| {name} | {windows:.1f} | {covered / balls:.3f} ({balls}) | {cells} | "
+                     f"{sum(r['wrong_scale'] for r in mine)} | {sum(r['no_window'] for r in mine)} |")
+    return "\n".join(lines)
 
 
 def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: PatchData, pretext_dir: Path) -> None:
@@ -367,6 +414,8 @@ def main(argv=None) -> int:
                         help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
                              "(each pretrained on the fold's training frames; compared with random per fold)")
     parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
+    parser.add_argument("--candidates-only", action="store_true",
+                        help="the proposer and the candidates' coverage only (no patch models)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args(argv)
     if not (args.data / "images").is_dir() or not (args.data / "labels").is_dir():
@@ -382,7 +431,10 @@ def main(argv=None) -> int:
         params_path.write_text(yaml.safe_dump(params))
         refine = build(RefineConfig, load_section(params_path, "refine"), "refine")
         detect_config = build(DetectConfig, load_section(params_path, "detect"), "detect")
-        ball_share = build(PatchesConfig, load_section(params_path, "patches"), "patches").ball_share
+        patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
+        ball_share = patches_config.ball_share
+        shares = (ball_share * (1 - patches_config.share_jitter), ball_share * (1 + patches_config.share_jitter))
+        coverage_rows: list[dict] = []
         started = time.perf_counter()
         frames, index, labels, groups = load_set(args.data, refine)
         folds = grouped_folds(groups, args.folds)
@@ -397,6 +449,21 @@ def main(argv=None) -> int:
             train_ids = [f for f in index["frame_id"] if f not in set(test_ids)]
             patches = protocol_patches(frames, labels, test_ids, seed=12345)
             table, data = fold_data(params_path, train_ids, frames, index, labels, groups)
+            generator = None
+            if not args.no_detect:
+                t0 = time.perf_counter()
+                proposer = fold_proposer(params_path, table, data, frames, labels, Path(tmp) / f"fold{k}-proposer.pt")
+                learned = LearnedProposals(proposer, detect_config.learned_scales, detect_config.max_candidates,
+                                           ball_share)
+                classical = ClassicalProposals(detect_config.classical_scales, detect_config.max_candidates,
+                                               ball_share)
+                for name, g in (("learned", learned), ("classical", classical)):
+                    c = coverage(g, ((f, frames[f]) for f in test_ids), frame_circles(labels), shares)
+                    coverage_rows.append({"generator": name, "fold": k, **c})
+                    print(f"fold {k} {name} candidates: coverage {c['coverage']:.3f} of {c['balls']} balls, "
+                          f"{c['windows_per_frame']:.1f} windows a frame", flush=True)
+                print(f"fold {k} proposer trained in {time.perf_counter() - t0:.0f} s", flush=True)
+                generator = learned if detect_config.proposals == "learned" else None
             pretext_dir = Path(tmp) / f"fold{k}-pretext"
             pretext_dir.mkdir()
             for init in args.inits:
@@ -404,7 +471,7 @@ def main(argv=None) -> int:
                 initialisation(params_path, init, table, data, pretext_dir)
                 if init != finetune_stage.RANDOM:
                     print(f"fold {k} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
-            for seed in args.seeds:
+            for seed in [] if args.candidates_only else args.seeds:
                 recipes = [("pipeline" if init == finetune_stage.RANDOM else f"pipeline {init}",
                             lambda s=seed, k=k, i=init: pipeline_recipe(params_path, data, i, s, pretext_dir,
                                                                         Path(tmp) / f"fold{k}-{i}-{s}"))
@@ -417,13 +484,19 @@ def main(argv=None) -> int:
                     seconds = time.perf_counter() - t0
                     scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
                     result = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
-                                   not args.no_detect)
+                                   not args.no_detect, generator)
                     rows.append({"recipe": name, "fold": k, "seed": seed, **result})
                     cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
                     print(f"fold {k} seed {seed} {name:9s} ({n} train patches, {balls} balls, {seconds:.0f} s): "
                           f"{cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]", flush=True)
         print()
-        print(summary_table(rows))
+        if coverage_rows:
+            print("Candidates on the test folds (a ball covered: a window holds its centre at a trained scale, "
+                  f"ball diameter / side {shares[0]:.2f}-{shares[1]:.2f}):\n")
+            print(coverage_table(coverage_rows))
+            print()
+        if rows:
+            print(summary_table(rows))
         if len(args.inits) > 1 and finetune_stage.RANDOM in args.inits:
             print()
             print(versus_random(rows))

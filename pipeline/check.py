@@ -27,6 +27,7 @@ SECTIONS = {
     "train": None,
     "maml": None,  # pipeline.maml.load_config
     "finetune": None,  # pipeline.finetune.load_config, and its inits against the pretext tasks
+    "proposer": "pipeline.proposer:ProposerParams",  # with train: pipeline.proposer.load_config
     "detect": "pipeline.proposals:DetectConfig",
     "export": "pipeline.export:ExportConfig",
 }
@@ -50,7 +51,7 @@ def check_file(params_path: str | Path) -> list[str]:
     unknown sections and cross-section names (finetune.inits against pretext.tasks); empty when
     all is well. Stage ``check-params`` runs it first, so a mistake anywhere stops ``dvc repro``
     before any work."""
-    from pipeline import finetune, maml, pretrain
+    from pipeline import finetune, maml, pretrain, proposer
 
     params_path = Path(params_path)
     problems = _problems(load_section, params_path, "simulate")  # the file: missing, not YAML, ...
@@ -73,6 +74,7 @@ def check_file(params_path: str | Path) -> list[str]:
         for task in tasks:
             problems += [p for p in _problems(pretrain.load_config, params_path, task) if p not in problems]
     problems += _problems(maml.load_config, params_path)
+    problems += [p for p in _problems(proposer.load_config, params_path) if p not in problems]
     problems += [p for p in _problems(finetune.load_config, params_path) if p not in problems]
     try:
         config, _ = build_checked(finetune.FinetuneConfig, load_section(params_path, "finetune"), "finetune")

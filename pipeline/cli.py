@@ -136,6 +136,17 @@ def _finetune(args: argparse.Namespace) -> None:
               f"{r.best_epoch} ({r.seconds:.0f} s)")
 
 
+def _proposer(args: argparse.Namespace) -> None:
+    from pipeline.proposer import coverage_lines, proposer_stage
+
+    result = proposer_stage(Path(args.frames), Path(args.labels), Path(args.manifest), Path(args.out),
+                            Path(args.curves), Path(args.report), Path(args.params), resume=args.resume,
+                            progress=not args.quiet)
+    print(f"proposer: {args.out}")
+    for line in coverage_lines(result):
+        print(f"  {line}")
+
+
 def _evaluate(args: argparse.Namespace) -> None:
     import json
 
@@ -200,25 +211,26 @@ def _report(args: argparse.Namespace) -> None:
                           Path(args.audit), Path(args.quality), Path(args.split_summary), Path(args.markdown),
                           Path(args.plots), Path(args.html), pretext_dir=Path(args.pretext) if args.pretext else None,
                           detect_metrics=args.detect or [], overlays=args.overlays or [],
-                          headline_json=Path(args.headline) if args.headline else None)
+                          headline_json=Path(args.headline) if args.headline else None,
+                          coverage_json=Path(args.coverage) if args.coverage else None)
     print(result.text())
 
 
 def _detect(args: argparse.Namespace) -> None:
     from pipeline import store
-    from pipeline.detect import DetectConfig, run_detect, split_frame_ids
+    from pipeline.detect import DetectConfig, run_detect
     from pipeline.export import best_checkpoint
     from pipeline.patches import PatchesConfig
     from pipeline.refine import RefineConfig
 
-    config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals,
+    config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals, "proposer": args.proposer,
                           "score_threshold": args.score_threshold, "every_nth": args.every_nth})
     ball_share = stage_config(PatchesConfig, args.params, "patches").ball_share
     frame_ids = None
     if args.split:
         if not args.manifest:
             raise PipelineError("detect --split needs --manifest (the split stage's manifest.csv)")
-        frame_ids = split_frame_ids(Path(args.manifest), args.split)
+        frame_ids = store.split_frame_ids(Path(args.manifest), args.split)
     missing = [p for p in [*args.input, *([args.labels] if args.labels else [])] if not Path(p).exists()]
     if missing and args.skip_missing:
         # An optional evaluation set (detect.real_images in dvc.yaml) that this machine lacks.
@@ -443,6 +455,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
     p.set_defaults(run=_finetune)
 
+    p = sub.add_parser("proposer", help="train the ball proposer on whole frames; candidate coverage",
+                       description="Train the network that proposes ball candidates on whole frames "
+                                   "(detect.proposals learned) on the frames of proposer.splits with every ball "
+                                   "of the labels, validated on the val split; then the coverage of the learned "
+                                   "and the classical candidates on the val and test frames (labelled balls a "
+                                   "window presents at a trained scale, per radius and cause of miss).")
+    p.add_argument("--frames", required=True, help="frames store folder (extract)")
+    p.add_argument("--labels", required=True, help="labels Parquet (LABELS schema; import-labels' labels.parquet)")
+    p.add_argument("--manifest", required=True, help="split manifest.csv (which frame is in which split)")
+    p.add_argument("--out", required=True, help="proposer checkpoint (models/proposer.pt)")
+    p.add_argument("--curves", required=True, help="per-epoch CSV")
+    p.add_argument("--report", required=True, help="coverage JSON")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
+    p.set_defaults(run=_proposer)
+
     p = sub.add_parser("evaluate", help="fine-tuned models on the test split, or one model on labelled images",
                        description="Study mode (--splits, --models): every fine-tuned model on the val and test "
                                    "splits, intervals over seeds, the best initialisation by val loss. Image-set "
@@ -479,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlays", nargs="+", metavar="DIR", help="detect output folders whose overlays to show")
     p.add_argument("--headline", help="write the few figures compared across experiments here (JSON; the "
                                       "study's dvc metrics)")
+    p.add_argument("--coverage", help="the proposer stage's candidate coverage (reports/proposer/coverage.json)")
     p.set_defaults(run=_report)
 
     p = sub.add_parser("detect", help="full-frame ball detection with the patch model (+ overlays, full-frame AP)",
@@ -492,7 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input", required=True, nargs="+", metavar="PATH",
                    help="logs / videos / image folders / frames stores")
     p.add_argument("--out", required=True, help="output folder (replaced atomically)")
-    p.add_argument("--proposals", choices=["classical", "sliding"], help="override detect.proposals")
+    p.add_argument("--proposals", choices=["learned", "classical", "sliding"], help="override detect.proposals")
+    p.add_argument("--proposer", help="override detect.proposer (the proposer checkpoint of proposals learned)")
     p.add_argument("--score-threshold", type=float, help="override detect.score_threshold")
     p.add_argument("--every-nth", type=int, help="override detect.every_nth (logs / videos)")
     p.add_argument("--draw", action="store_true", help="write overlays/<frame id>.png (truth in cyan with --labels)")

@@ -33,7 +33,7 @@ from pipeline.proposals import MIN_SIDE, DetectConfig, make_generator
 
 __all__ = ["DetectConfig", "DetectResult", "OnnxScorer", "TorchScorer", "detect_frames", "frame_ap", "frame_outcomes",
            "iter_frames",
-           "load_scorer", "run_detect", "split_frame_ids", "FrameTruth"]
+           "load_scorer", "run_detect", "FrameTruth"]
 
 Frame = tuple[dict, np.ndarray]
 
@@ -141,19 +141,6 @@ def iter_frames(inputs: Iterable[str | Path], every_nth: int = 1, frame_ids: Ite
             getattr(images, "close", lambda: None)()
         if problems is not None:
             problems.extend(f"{source.path}: {p}" for p in [*report.problems, *report.skipped])
-
-
-def split_frame_ids(manifest: str | Path, split: str) -> set[str]:
-    """Frame ids of one split of a split stage's ``manifest.csv`` (its patches' frames)."""
-    manifest = Path(manifest)
-    try:
-        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
-    except (OSError, ValueError) as exc:
-        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
-    ids = set(table.loc[table["split"] == split, "frame_id"])
-    if not ids:
-        raise InputError(manifest, f"no frames in split {split!r} (splits: {sorted(set(table['split']))})")
-    return ids
 
 
 # ------------------------------------------------------------------------------ detection
@@ -323,19 +310,6 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
 
 
 # ------------------------------------------------------------------------------ evaluation
-def label_circles(labels: pd.DataFrame) -> pd.DataFrame:
-    """Ball rows of a LABELS table as frame_id, cx, cy, r (the box's inscribed circle where the
-    labels have no circle, as the patches stage does)."""
-    balls = labels.loc[labels["cls"] == "ball", ["frame_id", "x1", "y1", "x2", "y2", "cx", "cy", "r"]]
-    b = balls[["x1", "y1", "x2", "y2", "cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 7).copy()
-    no_circle = ~np.isfinite(b[:, 6])
-    b[no_circle, 4] = (b[no_circle, 0] + b[no_circle, 2]) / 2
-    b[no_circle, 5] = (b[no_circle, 1] + b[no_circle, 3]) / 2
-    b[no_circle, 6] = ((b[no_circle, 2] - b[no_circle, 0]) + (b[no_circle, 3] - b[no_circle, 1])) / 4
-    return pd.DataFrame({"frame_id": balls["frame_id"].astype(str).to_numpy(), "cx": b[:, 4], "cy": b[:, 5],
-                         "r": b[:, 6]})
-
-
 class FrameTruth:
     """The labelled balls of the frames detected on, from a LABELS Parquet table (by frame id) or
     from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``refine`` imports, the
@@ -395,7 +369,7 @@ class FrameTruth:
     def circles(self, frame_id: str) -> pd.DataFrame:
         """The frame's labelled ball circles (empty when it has none)."""
         table = self.table()
-        return label_circles(table[table["frame_id"] == frame_id])
+        return metrics.label_circles(table[table["frame_id"] == frame_id])
 
 
 def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable[str] | None = None,
@@ -405,7 +379,7 @@ def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable
     detection or a labelled ball; pass the frames actually processed, so that a labelled frame
     without detections counts as missed and unprocessed frames do not). Labelled balls with
     r < ``min_radius`` are left out. NaN APs when there is no labelled ball."""
-    truth = label_circles(labels)
+    truth = metrics.label_circles(labels)
     truth = truth[truth["r"] >= min_radius]
     det = detections[["frame_id", "cx", "cy", "r", "score"]]
     if frame_ids is None:
@@ -435,7 +409,7 @@ def frame_outcomes(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: It
     """Per frame of ``frame_ids``: labelled balls, hits, misses and false positives of the
     detections at or above ``threshold`` (what an overlay shows), matched greedily by score at
     circle IoU >= ``iou``; so a person (and the report) can go straight to the frames that fail."""
-    truth = label_circles(labels)
+    truth = metrics.label_circles(labels)
     det = detections[detections["score"] >= threshold]
     det_by = {k: g for k, g in det.groupby("frame_id")}
     tru_by = {k: g[["cx", "cy", "r"]].to_numpy(np.float64) for k, g in truth.groupby("frame_id")}

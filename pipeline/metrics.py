@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pandas as pd
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -379,3 +382,53 @@ def summarize(prob: np.ndarray, pred_xyr: np.ndarray, label: np.ndarray, true_xy
     out["n"] = len(prob)
     out["n_ball"] = int(ball.sum())
     return out
+
+
+# ------------------------------------------------------------------------------ candidates
+RADIUS_BINS = (0.0, 8.0, 16.0, 32.0, math.inf)  # px: far (radius up to 8), mid, near, very near
+MISS_CAUSES = ("covered", "wrong_scale", "no_window")
+
+
+def window_coverage(windows: np.ndarray, balls: np.ndarray, shares: tuple[float, float]) -> list[str]:
+    """Per ball (N, 3: cx, cy, r) whether a window (K, 3: x0, y0, side) could present it to the
+    model: ``covered`` (a window holds its centre at a ball diameter / side within ``shares``, the
+    trained range), ``wrong_scale`` (windows hold the centre, none at a trained scale) or
+    ``no_window`` (no window holds the centre)."""
+    windows = np.asarray(windows, np.float64).reshape(-1, 3)
+    out = []
+    for cx, cy, r in np.asarray(balls, np.float64).reshape(-1, 3):
+        x0, y0, side = windows[:, 0], windows[:, 1], windows[:, 2]
+        holds = (x0 <= cx) & (cx <= x0 + side) & (y0 <= cy) & (cy <= y0 + side)
+        share = 2 * r / side
+        trained = holds & (share >= shares[0]) & (share <= shares[1])
+        out.append(MISS_CAUSES[0] if trained.any() else MISS_CAUSES[1] if holds.any() else MISS_CAUSES[2])
+    return out
+
+
+def coverage_summary(radii: np.ndarray, outcomes: list[str]) -> dict:
+    """Coverage overall and per radius bin (``RADIUS_BINS``), with the count of each cause."""
+    radii = np.asarray(radii, np.float64)
+    outcomes = np.asarray(outcomes, dtype=object)
+
+    def part(mask):
+        n = int(mask.sum())
+        counts = {c: int((outcomes[mask] == c).sum()) for c in MISS_CAUSES}
+        return {"balls": n, "coverage": counts["covered"] / n if n else math.nan, **counts}
+
+    bins = {}
+    for lo, hi in zip(RADIUS_BINS[:-1], RADIUS_BINS[1:]):
+        bins[f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}"] = part((radii > lo) & (radii <= hi))
+    return {**part(np.ones(len(radii), bool)), "by_radius": bins}
+
+
+def label_circles(labels: pd.DataFrame) -> pd.DataFrame:
+    """Ball rows of a LABELS table as frame_id, cx, cy, r (the box's inscribed circle where the
+    labels have no circle, as the patches stage does)."""
+    balls = labels.loc[labels["cls"] == "ball", ["frame_id", "x1", "y1", "x2", "y2", "cx", "cy", "r"]]
+    b = balls[["x1", "y1", "x2", "y2", "cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 7).copy()
+    no_circle = ~np.isfinite(b[:, 6])
+    b[no_circle, 4] = (b[no_circle, 0] + b[no_circle, 2]) / 2
+    b[no_circle, 5] = (b[no_circle, 1] + b[no_circle, 3]) / 2
+    b[no_circle, 6] = ((b[no_circle, 2] - b[no_circle, 0]) + (b[no_circle, 3] - b[no_circle, 1])) / 4
+    return pd.DataFrame({"frame_id": balls["frame_id"].astype(str).to_numpy(), "cx": b[:, 4], "cy": b[:, 5],
+                         "r": b[:, 6]})

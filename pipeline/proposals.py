@@ -1,8 +1,14 @@
 """Ball candidates for full-frame detection: square windows (x0, y0, side) in frame pixels.
 
-Two generators behind one interface (``generator(rgb) -> (K, 3) float64 windows``, with a
-``name``), both built by :func:`make_generator` from the ``detect`` params:
+Three generators behind one interface (``generator(rgb) -> (K, 3) float64 windows``, with a
+``name``), built by :func:`make_generator` from the ``detect`` params:
 
+* ``learned`` (default): the proposer stage's network (``pipeline.models.proposer``) on the
+  frame resized to its input size, one pass per frame; its strongest local maxima, best first,
+  each a circle (centre, radius) that gives windows of side ``2 r / ball_share x m`` for every
+  m in ``learned_scales``; at most ``max_candidates`` windows. It learns the balls of your
+  labelled frames (far ones, ones on lines, at robots' feet, cut by the frame's edge) where
+  the classical evidence has fixed rules (``benchmarks/candidates.py`` measures both).
 * ``classical``: where a ball can be, by the classical labeller's own evidence
   (``pipeline.labelers.classical``): the frame's field segmentation, its ball candidates
   (inscribed circles of non-field blobs with dark patches inside), each refined and scored at
@@ -23,13 +29,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import InputError
 from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
 from pipeline.patches import ball_window, hard_candidates
 
-GENERATORS = ("classical", "sliding")
+GENERATORS = ("learned", "classical", "sliding")
 MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
 
 
@@ -37,7 +45,9 @@ MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
 class DetectConfig:
     """``detect`` section of params.yaml (full-frame detection with the patch model)."""
 
-    proposals: str = "classical"  # candidate generator: classical or sliding
+    proposals: str = "learned"  # candidate generator: learned, classical or sliding
+    proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
+    learned_scales: list[float] = field(default_factory=lambda: [0.8, 1.25])  # window side x the proposed ball's
     classical_scales: list[float] = field(default_factory=lambda: [0.8, 1.25, 2.0])  # window side x blob size
     max_candidates: int = 48  # classical windows per frame at most (strongest blobs first)
     sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
@@ -57,8 +67,9 @@ class DetectConfig:
         problems = []
         if self.proposals not in GENERATORS:
             problems.append(f"proposals: must be one of {list(GENERATORS)}, got {self.proposals!r}")
-        if not self.classical_scales or min(self.classical_scales) <= 0:
-            problems.append(f"classical_scales: must be positive numbers, got {self.classical_scales}")
+        for name in ("classical_scales", "learned_scales"):
+            if not getattr(self, name) or min(getattr(self, name)) <= 0:
+                problems.append(f"{name}: must be positive numbers, got {getattr(self, name)}")
         if self.max_candidates < 1:
             problems.append(f"max_candidates: must be >= 1, got {self.max_candidates}")
         if not self.sliding_scales or not all(0 < s <= 1 for s in self.sliding_scales):
@@ -140,6 +151,42 @@ class ClassicalProposals:
         return blob_windows(self.blobs(rgb), width, height, self.scales, self.ball_share, self.max_candidates)
 
 
+class LearnedProposals:
+    """The proposer network's peaks (see the module docstring)."""
+
+    name = "learned"
+
+    def __init__(self, proposer, scales=(0.8, 1.25), max_candidates: int = 48, ball_share: float = 0.625):
+        """``proposer``: a BallProposer, or the path of the proposer stage's checkpoint."""
+        from pipeline.models.checkpoint import load_proposer
+
+        self.proposer = load_proposer(proposer)[0] if isinstance(proposer, (str, Path)) else proposer.eval()
+        self.scales = [float(s) for s in scales]
+        self.max_candidates = max_candidates
+        self.ball_share = ball_share
+        self.peaks = max(1, math.ceil(max_candidates / len(self.scales)))
+
+    def circles(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Proposed balls (K, 3: cx, cy, r in frame pixels) and their probabilities, best first."""
+        import cv2
+        import torch
+
+        from pipeline.models.proposer import peaks
+
+        height, width = rgb.shape[:2]
+        size = self.proposer.config.input_size
+        small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), size, interpolation=cv2.INTER_AREA)
+        with torch.inference_mode():
+            circles, prob = peaks(self.proposer(torch.from_numpy(small).permute(2, 0, 1)[None]), self.peaks)
+        sx, sy = width / size[0], height / size[1]
+        out = circles[0].double().numpy() * np.array([sx, sy, (sx + sy) / 2])
+        return out, prob[0].double().numpy()
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        height, width = rgb.shape[:2]
+        return blob_windows(self.circles(rgb)[0], width, height, self.scales, self.ball_share, self.max_candidates)
+
+
 class SlidingProposals:
     """Dense multi-scale sliding window (see the module docstring)."""
 
@@ -176,6 +223,12 @@ class SlidingProposals:
 def make_generator(config: DetectConfig, ball_share: float = 0.5):
     """The configured candidate generator; ``ball_share``: ``patches.ball_share`` (the ball's
     diameter over the window side that the model was trained on)."""
+    if config.proposals == "learned":
+        path = Path(config.proposer)
+        if not path.is_file():
+            raise InputError(path, "no proposer checkpoint for detect.proposals learned: run `dvc repro proposer` "
+                                   "(or `python -m pipeline proposer`), or set detect.proposals to classical")
+        return LearnedProposals(path, config.learned_scales, config.max_candidates, ball_share)
     if config.proposals == "classical":
         return ClassicalProposals(config.classical_scales, config.max_candidates, ball_share)
     if config.proposals == "sliding":

@@ -411,7 +411,7 @@ def _finite_or_none(x) -> float | None:
 def detection_section(entries: list[dict]) -> Section:
     """Full-frame detection first: what a user of the model gets on whole camera frames."""
     s = Section("Full-frame ball detection (the headline)")
-    s.p("The chosen model on whole frames: classical ball proposals, the patch model on each, NMS; scored "
+    s.p("The chosen model on whole frames: ball candidates (the proposals column), the patch model on each, NMS; scored "
         "with COCO AP on circle IoU, one image per frame. Unlike the patch metrics below, this does not depend "
         "on how the test negatives were sampled.")
     rows = full_frame_rows(entries)
@@ -420,6 +420,28 @@ def detection_section(entries: list[dict]) -> Section:
     else:
         s.p("No full-frame results yet: run the detect-demo / detect-real stages (dvc repro).")
     return s
+
+
+def candidates_section(coverage: dict | None) -> Section:
+    """How many labelled balls the candidates present to the model (stage proposer's report)."""
+    s = Section("Ball candidates on whole frames")
+    if not coverage:
+        return s.p("No candidate coverage yet: run the proposer stage (dvc repro).")
+    lo, hi = coverage["trained_scales"]
+    s.p(f"A labelled ball is covered when a candidate window holds its centre at a scale the model was trained "
+        f"on (ball diameter / window side {lo:.2f}–{hi:.2f}); a ball no window covers can never be detected. "
+        f"At most {coverage['max_candidates']} windows a frame (detect.max_candidates). Misses: wrong scale "
+        f"(windows hold the centre, none at a trained scale) or no window.")
+    bins = next(iter(next(iter(coverage["splits"].values())).values()))["by_radius"]
+    header = ["split", "candidates", "windows / frame", "coverage", *[f"radius {k} px" for k in bins],
+              "wrong scale", "no window"]
+    rows = []
+    for split, by_generator in coverage["splits"].items():
+        for name, c in by_generator.items():
+            rows.append([split, name, f"{c['windows_per_frame']:.1f}", f"{_fmt(c['coverage'], 3)} of {c['balls']}",
+                         *[f"{_fmt(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–"
+                           for v in c["by_radius"].values()], str(c["wrong_scale"]), str(c["no_window"])])
+    return s.table(Table(header, rows))
 
 
 def detection_headline(entries: list[dict]) -> list[str]:
@@ -920,7 +942,7 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                  out_md: Path, plots_dir: Path, html_path: Path, figures_dir: Path | None = None,
                  pretext_dir: Path | None = None, data_note: str | None = None, per_gallery: int = 12,
                  zoom: int = 4, detect_metrics: list[Path] = (), overlays: list[Path] = (),
-                 headline_json: Path | None = None) -> ReportResult:
+                 headline_json: Path | None = None, coverage_json: Path | None = None) -> ReportResult:
     """Write ``out_md``, the plot data in ``plots_dir``, PNG figures and gallery patches in
     ``figures_dir`` (default ``<html dir>/figures``) and ``html_path``, which references them relatively.
 
@@ -928,7 +950,8 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     ``pretext_dir`` the pretext curves ``<task>.csv``; the audit / quality / split summary files
     and the curves are optional (their sections say "not available"). ``detect_metrics``: the
     detect runs' full-frame AP files, the first section; ``overlays``: their output folders;
-    ``headline_json``: the study's DVC metrics (:func:`headline_metrics`).
+    ``headline_json``: the study's DVC metrics (:func:`headline_metrics`); ``coverage_json``: the
+    proposer stage's candidate coverage.
     """
     results = _load_json(results_json)
     if results is None:
@@ -940,7 +963,8 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     top = fractions[-1] if fractions else "1"
 
     detections = read_detect_metrics(detect_metrics)
-    sections = [detection_section(detections), *study_sections(results, data_note)]
+    coverage = _load_json(coverage_json) if coverage_json is not None else None
+    sections = [detection_section(detections), candidates_section(coverage), *study_sections(results, data_note)]
     lines = detection_headline(detections) + headline(results)
     title = "Self-supervised ball detection: the paper's tables and ours"
     md = to_markdown(title, [Section("Headline").ul(lines), *sections])

@@ -350,3 +350,16 @@ class FramesStore:
 
     def image(self, frame_id: str) -> np.ndarray:
         return next(self.frames([frame_id]))[1]
+
+
+def split_frame_ids(manifest: str | Path, split: str) -> set[str]:
+    """Frame ids of one split of a split stage's ``manifest.csv`` (its patches' frames)."""
+    manifest = Path(manifest)
+    try:
+        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
+    except (OSError, ValueError) as exc:
+        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+    ids = set(table.loc[table["split"] == split, "frame_id"])
+    if not ids:
+        raise InputError(manifest, f"no frames in split {split!r} (splits: {sorted(set(table['split']))})")
+    return ids

@@ -229,6 +229,68 @@ class PatchData:
         return self.images[index], {"label": self.labels[index], "xyr": self.xyr[index]}
 
 
+@dataclass
+class FrameData:
+    """Whole frames held in memory for the proposer, with the interface :func:`fit` drives:
+    ``images`` uint8 [N, 3, H, W] (every frame resized to one size), ``balls`` float32 [N, M, 3]
+    (cx, cy, r in the resized frame's pixels; NaN rows pad frames with fewer balls), ids."""
+
+    images: torch.Tensor
+    balls: torch.Tensor
+    frame_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.images.device
+
+    @property
+    def labels_np(self) -> np.ndarray:
+        """1 for a frame with a ball, 0 without (what batches are drawn over)."""
+        return torch.isfinite(self.balls[..., 0]).any(1).long().cpu().numpy()
+
+    @classmethod
+    def from_frames(cls, frames, circles: dict[str, np.ndarray], size: tuple[int, int]) -> FrameData:
+        """From (frame id, rgb) pairs and each frame's ball circles (K, 3: cx, cy, r in its own
+        pixels), resized to ``size`` (width, height) with area averaging."""
+        import cv2
+
+        width, height = size
+        images, ids, balls = [], [], []
+        for frame_id, rgb in frames:
+            h, w = rgb.shape[:2]
+            images.append(cv2.resize(np.ascontiguousarray(rgb), (width, height), interpolation=cv2.INTER_AREA))
+            sx, sy = width / w, height / h
+            c = np.asarray(circles.get(frame_id, np.zeros((0, 3))), np.float32).reshape(-1, 3)
+            balls.append(c * np.array([sx, sy, (sx + sy) / 2], np.float32))
+            ids.append(frame_id)
+        most = max([len(b) for b in balls] + [1])
+        padded = np.full((len(balls), most, 3), np.nan, np.float32)
+        for i, b in enumerate(balls):
+            padded[i, :len(b)] = b
+        stacked = np.stack(images) if images else np.zeros((0, height, width, 3), np.uint8)
+        return cls(torch.from_numpy(stacked).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(padded),
+                   np.asarray(ids, dtype=str))
+
+    def subset(self, index) -> FrameData:
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)
+        t = torch.from_numpy(index.astype(np.int64)).to(self.device)
+        return FrameData(self.images[t], self.balls[t], self.frame_ids[index])
+
+    def to(self, device: torch.device | str) -> FrameData:
+        return FrameData(self.images.to(device), self.balls.to(device), self.frame_ids)
+
+    def batch(self, index: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        if not isinstance(index, torch.Tensor):
+            index = torch.from_numpy(np.asarray(index, dtype=np.int64))
+        index = index.to(self.device, non_blocking=True)
+        return self.images[index], {"balls": self.balls[index]}
+
+
 def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
     """The loop's AdamW, on the device the model's parameters are on: the fused kernel (one
     pass over every parameter tensor per step, instead of a dozen small ops per tensor) where
@@ -417,7 +479,7 @@ def _nonfinite(what: str, epoch: int, batch: int, batches: int, value: float, lr
         "for --resume")
 
 
-def evaluate(task: Task, model: nn.Module, data: PatchData, config: TrainConfig, *, epoch: int = 0,
+def evaluate(task: Task, model: nn.Module, data: PatchData | FrameData, config: TrainConfig, *, epoch: int = 0,
              amp: bool = False) -> dict[str, float]:
     """Mean task metrics over ``data`` (eval mode, no augmentation, fixed batches every epoch)."""
     model.eval()
@@ -438,7 +500,7 @@ def evaluate(task: Task, model: nn.Module, data: PatchData, config: TrainConfig,
     return _mean(totals, count)
 
 
-def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: TrainConfig, *,
+def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchData | FrameData, config: TrainConfig, *,
         state_path: str | Path, metrics_csv: str | Path | None = None, live_dir: str | Path | None = None,
         resume: bool = False, progress: bool = True,
         on_epoch_end: Callable[[dict], None] | None = None) -> FitResult:
@@ -457,7 +519,7 @@ def fit(task: Task, model: nn.Module, train: PatchData, val: PatchData, config: 
     device = select_device(config.device)
     amp = config.amp and device.type == "cuda"
     if len(train) == 0 or len(val) == 0:
-        raise PipelineError(f"training needs patches in both splits; got {len(train)} train, {len(val)} val")
+        raise PipelineError(f"training needs data in both splits; got {len(train)} train, {len(val)} val")
     train, val = train.to(device), val.to(device)
     model.to(device)
     fingerprint = _fingerprint(task, config)

@@ -28,11 +28,10 @@ from pipeline.detect import (
     recentred_windows,
     run_detect,
     score_windows,
-    split_frame_ids,
 )
 from pipeline.errors import InputError
 from pipeline.metrics import circle_iou
-from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
+from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
 from pipeline.patches import _crop
@@ -138,7 +137,41 @@ def test_both_generators_put_a_window_around_the_ball_and_count_candidates():
     assert ((grid[:, 0] >= 0) & (grid[:, 1] >= 0) & (grid[:, 0] + grid[:, 2] <= 320)
             & (grid[:, 1] + grid[:, 2] <= 240)).all()
     assert make_generator(DetectConfig(proposals="sliding")).name == "sliding"
-    assert make_generator(DetectConfig()).name == "classical"
+    assert make_generator(DetectConfig(proposals="classical")).name == "classical"
+
+
+def test_learned_proposals_come_from_a_trained_proposer_checkpoint(tmp_path):
+    """A proposer trained (briefly) on frames like make_frame's finds their ball; detect loads it
+    from its checkpoint, and a missing or wrong checkpoint is a clear error."""
+    torch.manual_seed(0)
+    frames = [make_frame(seed) for seed in range(8)]
+    images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)
+    balls = torch.tensor([[list(BALL)]] * len(frames), dtype=torch.float32)
+    proposer = BallProposer(ProposerConfig(input_size=(320, 240)))
+    task = ProposalTask(zoom_min=1.0, zoom_max=1.0)
+    opt = torch.optim.Adam(proposer.parameters(), 1e-2)
+    for _ in range(40):
+        loss, _ = task.loss(proposer(images), task.targets(images, {"balls": balls}))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    path = tmp_path / "proposer.pt"
+    save_checkpoint(path, kind="proposer", extractor_state=proposer.state_dict(), config=proposer.config)
+    generator = make_generator(DetectConfig(proposals="learned", proposer=str(path), max_candidates=8), 0.625)
+    assert generator.name == "learned"
+    windows = generator(make_frame(99))
+    assert 0 < len(windows) <= 8 and len(_windows_around(windows, BALL)) >= 1
+    circles, prob = generator.circles(make_frame(99))
+    assert math.hypot(circles[0, 0] - BALL[0], circles[0, 1] - BALL[1]) < BALL[2]  # the best peak is the ball
+    assert (np.diff(prob) <= 0).all()
+    with pytest.raises(InputError, match=r"nowhere\.pt: no proposer checkpoint .*dvc repro proposer"):
+        make_generator(DetectConfig(proposals="learned", proposer=str(tmp_path / "nowhere.pt")))
+    detector = BallDetector(ModelConfig())
+    extractor, heads = split_state(detector)
+    save_checkpoint(tmp_path / "detector.pt", kind="detector", extractor_state=extractor, heads_state=heads,
+                    config=detector.config)
+    with pytest.raises(InputError, match=r"detector\.pt: a 'detector' checkpoint, not a proposer's"):
+        make_generator(DetectConfig(proposals="learned", proposer=str(tmp_path / "detector.pt")))
 
 
 def test_classical_proposals_rank_a_ball_on_a_line_above_field_speckles():
@@ -323,7 +356,7 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,
                     config=trained.config)
     out = tmp_path / "out"
-    result = run_detect(tmp_path / "model.pt", [folder], out, DetectConfig(), draw_overlays=True, video=True,
+    result = run_detect(tmp_path / "model.pt", [folder], out, DetectConfig(proposals="classical"), draw_overlays=True, video=True,
                         labels=tmp_path / "labels.parquet", metrics_path=tmp_path / "metrics.json", progress=False)
     det = store.read_table(out / "detections.parquet", schema.DETECTIONS)
     assert len(det) == len(result.detections) and set(det["frame_id"]) <= set(ids)
@@ -347,7 +380,7 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
     from pipeline.extract import ExtractConfig, extract
 
     extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
-    again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(),
+    again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(proposals="classical"),
                        frame_ids=ids[:2], progress=False)
     assert list(again.frames["frame_id"]) == ids[:2]
     # The store's frames keep their file names and capture times in frames.csv.
@@ -377,7 +410,7 @@ def test_labels_from_an_annotation_export_match_frames_by_file_name(trained, tmp
     extractor, heads = split_state(trained)
     save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,
                     config=trained.config)
-    result = run_detect(tmp_path / "model.pt", [folder], tmp_path / "out", DetectConfig(), labels=tmp_path / "export",
+    result = run_detect(tmp_path / "model.pt", [folder], tmp_path / "out", DetectConfig(proposals="classical"), labels=tmp_path / "export",
                         metrics_path=tmp_path / "m.json", progress=False, name="made frames")
     assert len(result.frames) == 3
     assert result.metrics["frames"] == 2 and result.metrics["frames_processed"] == 3
@@ -403,7 +436,7 @@ def test_detect_cli_chosen_model_and_optional_sets(trained, tmp_path, monkeypatc
     folder.mkdir()
     cv2.imwrite(str(folder / "a.png"), cv2.cvtColor(make_frame(1), cv2.COLOR_RGB2BGR))
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "params.yaml").write_text("{}")
+    (tmp_path / "params.yaml").write_text("detect: {proposals: classical}")
     assert main(["--quiet", "detect", "--chosen", "results.json", "--input", "images", "--out", "out"]) == 0
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["model"] == str(ckpt)
     # An optional evaluation set this machine lacks: a 'skipped' entry, not an error ...
@@ -415,6 +448,8 @@ def test_detect_cli_chosen_model_and_optional_sets(trained, tmp_path, monkeypatc
 
 
 def test_split_frame_ids(tmp_path):
+    from pipeline.store import split_frame_ids
+
     path = tmp_path / "manifest.csv"
     pd.DataFrame({"patch_id": ["p0", "p1", "p2"], "frame_id": ["f0", "f0", "f1"], "group": "g",
                   "condition": "c", "label": [1, 0, 0], "split": ["test", "test", "val"]}).to_csv(path, index=False)

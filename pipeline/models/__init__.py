@@ -1,4 +1,4 @@
-"""The ball detector, its checkpoints, batch augmentation and the task interface training uses."""
+"""The ball detector, the ball proposer, their checkpoints, batch augmentation and the task interface training uses."""
 
 from pipeline.models.augment import augment, flip_xyr
 from pipeline.models.checkpoint import (
@@ -6,6 +6,7 @@ from pipeline.models.checkpoint import (
     TransferReport,
     load_checkpoint,
     load_into_detector,
+    load_proposer,
     save_checkpoint,
     split_state,
 )
@@ -18,10 +19,11 @@ from pipeline.models.detector import (
     SeparableConv,
     count_parameters,
 )
+from pipeline.models.proposer import BallProposer, ProposalTask, ProposerConfig
 from pipeline.models.task import DetectionTask, Task
 
 __all__ = [
-    "BallDetector", "Checkpoint", "ClassificationHead", "DetectionTask", "FeatureExtractor", "ModelConfig",
-    "RegressionHead", "SeparableConv", "Task", "TransferReport", "augment", "count_parameters", "flip_xyr",
-    "load_checkpoint", "load_into_detector", "save_checkpoint", "split_state",
+    "BallDetector", "BallProposer", "Checkpoint", "ClassificationHead", "DetectionTask", "FeatureExtractor", "ModelConfig",
+    "ProposalTask", "ProposerConfig", "RegressionHead", "SeparableConv", "Task", "TransferReport", "augment", "count_parameters", "flip_xyr",
+    "load_checkpoint", "load_into_detector", "load_proposer", "save_checkpoint", "split_state",
 ]

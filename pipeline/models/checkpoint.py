@@ -3,8 +3,9 @@
 A checkpoint is a ``torch.save`` dict readable with ``weights_only=True`` (tensors and plain
 values only, nothing executed on load):
 
-    format "ssl-ball-checkpoint", version, kind (pretext task name, "maml", "detector", ...),
-    config (ModelConfig.to_dict()), extractor (state dict of the FeatureExtractor),
+    format "ssl-ball-checkpoint", version, kind (pretext task name, "maml", "detector",
+    "proposer", ...), config (ModelConfig.to_dict(); ProposerConfig's for kind "proposer"),
+    extractor (state dict of the FeatureExtractor; of the whole BallProposer for a proposer),
     heads (state dict of everything else in the trained module, keys relative to it, or None),
     metrics (name -> float), extra (plain values: epoch, seed, params, ...).
 
@@ -23,10 +24,12 @@ from torch import nn
 
 from pipeline.errors import InputError
 from pipeline.models.detector import BallDetector, ModelConfig
+from pipeline.models.proposer import BallProposer, ProposerConfig
 from pipeline.store import atomic_file
 
 FORMAT = "ssl-ball-checkpoint"
 VERSION = 1
+PROPOSER = "proposer"  # the kind of a proposer checkpoint
 
 StateDict = dict[str, torch.Tensor]
 
@@ -34,7 +37,7 @@ StateDict = dict[str, torch.Tensor]
 @dataclass
 class Checkpoint:
     kind: str
-    config: ModelConfig
+    config: ModelConfig | ProposerConfig
     extractor_state: StateDict
     heads_state: StateDict | None = None
     metrics: dict = field(default_factory=dict)
@@ -56,7 +59,7 @@ def split_state(module: nn.Module) -> tuple[StateDict, StateDict]:
 
 
 def save_checkpoint(path: str | Path, *, kind: str, extractor_state: StateDict,
-                    heads_state: StateDict | None = None, config: ModelConfig,
+                    heads_state: StateDict | None = None, config: ModelConfig | ProposerConfig,
                     metrics: dict | None = None, extra: dict | None = None) -> None:
     """Write a checkpoint atomically: a crash leaves the old file or none, never half a file.
 
@@ -91,7 +94,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if data.get("version") != VERSION:
         raise InputError(path, f"checkpoint version {data.get('version')!r}; this code reads version {VERSION}")
     try:
-        config = ModelConfig.from_dict(data["config"])
+        config = (ProposerConfig if data["kind"] == PROPOSER else ModelConfig).from_dict(data["config"])
         extractor = data["extractor"]
         heads = data["heads"]
         if not isinstance(extractor, dict) or not (heads is None or isinstance(heads, dict)):
@@ -100,6 +103,20 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
                           metrics=dict(data["metrics"]), extra=dict(data["extra"]), path=path)
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"malformed checkpoint: {e}") from None
+
+
+def load_proposer(path: str | Path) -> tuple[BallProposer, Checkpoint]:
+    """The proposer of a proposer checkpoint, in eval mode, and the checkpoint."""
+    checkpoint = load_checkpoint(path)
+    if checkpoint.kind != PROPOSER:
+        raise InputError(checkpoint.path, f"a {checkpoint.kind!r} checkpoint, not a proposer's "
+                                          "(the proposer stage writes models/proposer.pt)")
+    proposer = BallProposer(checkpoint.config)
+    try:
+        proposer.load_state_dict(checkpoint.extractor_state)
+    except RuntimeError as e:
+        raise InputError(checkpoint.path, f"its weights do not fit its proposer config: {e}") from None
+    return proposer.eval(), checkpoint
 
 
 @dataclass
