@@ -375,6 +375,7 @@ stages:
       - pipeline/extract.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/logs
       - pipeline/metrics.py
@@ -460,6 +461,7 @@ stages:
       - pipeline/extract.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/logs
       - pipeline/metrics.py
@@ -499,6 +501,7 @@ stages:
       - pipeline/extract.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/logs
       - pipeline/metrics.py
@@ -542,6 +545,7 @@ stages:
       - pipeline/extract.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/logs
       - pipeline/metrics.py

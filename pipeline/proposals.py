@@ -47,7 +47,7 @@ class DetectConfig:
 
     proposals: str = "learned"  # candidate generator: learned, classical or sliding
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
-    learned_scales: list[float] = field(default_factory=lambda: [0.8, 1.25])  # window side x the proposed ball's
+    learned_scales: list[float] = field(default_factory=lambda: [0.7, 1.0, 1.4])  # window side x the proposed ball's
     classical_scales: list[float] = field(default_factory=lambda: [0.8, 1.25, 2.0])  # window side x blob size
     max_candidates: int = 48  # classical windows per frame at most (strongest blobs first)
     sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
@@ -156,7 +156,7 @@ class LearnedProposals:
 
     name = "learned"
 
-    def __init__(self, proposer, scales=(0.8, 1.25), max_candidates: int = 48, ball_share: float = 0.625):
+    def __init__(self, proposer, scales=(0.7, 1.0, 1.4), max_candidates: int = 48, ball_share: float = 0.625):
         """``proposer``: a BallProposer, or the path of the proposer stage's checkpoint."""
         from pipeline.models.checkpoint import load_proposer
 

@@ -15,18 +15,20 @@ import torch
 from pipeline import schema, store
 from pipeline.detect import (
     DetectConfig,
-    TorchScorer,
-    circle_nms,
-    crop_windows,
-    detect_frame,
     detect_frames,
     frame_ap,
     frame_outcomes,
     iter_frames,
+    run_detect,
+)
+from pipeline.inference import (
+    TorchScorer,
+    circle_nms,
+    crop_windows,
+    detect_frame,
     load_scorer,
     predict_windows,
     recentred_windows,
-    run_detect,
     score_windows,
 )
 from pipeline.errors import InputError
