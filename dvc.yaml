@@ -80,14 +80,20 @@ stages:
       - data/sim/truth.parquet
       - pipeline/annotations
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/metrics.py
+      - pipeline/models
+      - pipeline/patches.py
       - pipeline/plots.py
       - pipeline/prelabel.py
+      - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py
     params:
       - prelabel
+      - detect
+      - patches.ball_share
     outs:
       - data/labels/pseudo.parquet
       - reports/prelabel/report.md

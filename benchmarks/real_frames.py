@@ -23,7 +23,9 @@ per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side;
 four random crops away from balls and one at each labelled robot's feet): accuracy, ball F1,
 mean circle IoU, patch AP@0.5 and mAP@0.70:0.95 (``pipeline.metrics.summarize``); and full-frame
 ``detect`` on the test frames (the configured proposals, NMS, re-centring): AP@0.5 and
-mAP@0.70:0.95 (``pipeline.detect.frame_ap``). Prints each fold and the mean and spread (sd over
+mAP@0.70:0.95 (``pipeline.detect.frame_ap``), and the ball F1 of its detections at
+``prelabel.score_threshold`` (circle IoU >= 0.5): the model as the pre-labeller of new frames
+(``prelabel.backend: detector``). Prints each fold and the mean and spread (sd over
 fold x seed runs).
 
 Per fold the proposer is trained as stage ``proposer`` trains it, on the fold's training frames
@@ -55,7 +57,7 @@ from torch import nn  # noqa: E402
 
 from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
-from pipeline.detect import FrameTruth, detect_frames, frame_ap, iter_frames  # noqa: E402
+from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes, iter_frames  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
 from pipeline.evaluate import interval  # noqa: E402
@@ -78,7 +80,7 @@ PATCH = 32
 # What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
 REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]")
 PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
-FRAME_METRICS = ("frame_ap50", "frame_map_70_95")
+FRAME_METRICS = ("frame_ap50", "frame_map_70_95", "prelabel_f1")
 
 
 # ------------------------------------------------------------------------------------ data
@@ -176,9 +178,11 @@ def protocol_patches(frames: dict[str, np.ndarray], labels: pd.DataFrame, frame_
 
 
 def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_share: float, detect: bool,
-          generator=None) -> dict:
+          generator=None, prelabel_threshold: float = 0.6) -> dict:
     """Patch metrics on the protocol's patches, and full-frame AP of ``detect`` on the test frames
-    (candidates from ``generator``, else the configured generator)."""
+    (candidates from ``generator``, else the configured generator); with it the ball F1 of its
+    detections at ``prelabel_threshold`` (circle IoU >= 0.5): the model as a pre-labeller
+    (``prelabel.backend: detector``)."""
     images, label, true_xyr = patches
     prob, xyr = [], []
     for start in range(0, len(images), 512):
@@ -191,8 +195,13 @@ def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_
         result = detect_frames(scorer, ((m, frames[m["frame_id"]]) for m in
                                         ({"frame_id": f} for f in test_ids)), config, generator=generator,
                                ball_share=ball_share)
-        ap = frame_ap(result.detections, labels[labels["frame_id"].isin(test_ids)], test_ids)
+        mine = labels[labels["frame_id"].isin(test_ids)]
+        ap = frame_ap(result.detections, mine, test_ids)
         out["frame_ap50"], out["frame_map_70_95"] = ap["ap50"], ap["map_70_95"]
+        counts = frame_outcomes(result.detections, mine, test_ids, prelabel_threshold)[
+            ["hits", "misses", "false_positives"]].sum()
+        errors = counts["misses"] + counts["false_positives"]
+        out["prelabel_f1"] = 2 * counts["hits"] / max(1, 2 * counts["hits"] + errors)
     return out
 
 
@@ -436,6 +445,7 @@ def main(argv=None) -> int:
         ball_share = patches_config.ball_share
         shares = (ball_share * (1 - patches_config.share_jitter), ball_share * (1 + patches_config.share_jitter))
         coverage_rows: list[dict] = []
+        prelabel_threshold = float(load_section(params_path, "prelabel").get("score_threshold", 0.6))
         started = time.perf_counter()
         frames, index, labels, groups = load_set(args.data, refine)
         folds = grouped_folds(groups, args.folds)
@@ -485,7 +495,7 @@ def main(argv=None) -> int:
                     seconds = time.perf_counter() - t0
                     scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
                     result = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
-                                   not args.no_detect, generator)
+                                   not args.no_detect, generator, prelabel_threshold)
                     rows.append({"recipe": name, "fold": k, "seed": seed, **result})
                     cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
                     print(f"fold {k} seed {seed} {name:9s} ({n} train patches, {balls} balls, {seconds:.0f} s): "

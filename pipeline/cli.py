@@ -40,13 +40,15 @@ def _extract(args: argparse.Namespace) -> None:
 
 
 def _prelabel(args: argparse.Namespace) -> None:
-    from pipeline.prelabel import PrelabelConfig, prelabel
+    from pipeline.patches import PatchesConfig
+    from pipeline.prelabel import PrelabelConfig, prelabel, write_report
+    from pipeline.proposals import DetectConfig
 
-    config = stage_config(PrelabelConfig, args.params, "prelabel", {"backend": args.backend})
-    from pipeline.prelabel import write_report
-
+    config = stage_config(PrelabelConfig, args.params, "prelabel", {"backend": args.backend, "weights": args.weights})
+    detect = stage_config(DetectConfig, args.params, "detect")
+    ball_share = stage_config(PatchesConfig, args.params, "patches").ball_share
     result = prelabel(Path(args.frames), Path(args.out), config, Path(args.truth) if args.truth else None,
-                      progress=not args.quiet)
+                      progress=not args.quiet, detect=detect, ball_share=ball_share)
     if args.report:
         write_report(result, config, Path(args.report))
     print(result.summary())
@@ -339,12 +341,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="override extract.workers (0 = all cores)")
     p.set_defaults(run=_extract)
 
-    p = sub.add_parser("prelabel", help="pseudo-label every frame (classical, or existing YOLO/COCO detections)",
+    p = sub.add_parser("prelabel", help="pseudo-label every frame (classical, a trained detector, YOLO-World, "
+                                        "or existing YOLO/COCO detections)",
                        description="Run a labeller backend over the frames store and write one row per box "
-                                   "(ball, robot) to a Parquet table; with --truth, print ball precision/recall.")
+                                   "(ball, robot) to a Parquet table; with --truth, print ball precision/recall. "
+                                   "Backend detector: a model this pipeline trained (--weights "
+                                   "models/ball_detector.onnx) on the detect section's candidates, balls only.")
     p.add_argument("--frames", required=True, help="frames store folder")
     p.add_argument("--out", required=True, help="labels Parquet file (replaced atomically)")
-    p.add_argument("--backend", help="override prelabel.backend")
+    p.add_argument("--backend", help="override prelabel.backend (classical, yolo_world, labels, detector)")
+    p.add_argument("--weights", help="override prelabel.weights (detector: models/ball_detector.onnx or a checkpoint)")
     p.add_argument("--truth", help="ground-truth table (the simulator's) to measure pseudo-label quality")
     p.add_argument("--report", metavar="DIR", help="write quality.json, report.md and scores.png here")
     p.set_defaults(run=_prelabel)

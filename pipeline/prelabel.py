@@ -21,7 +21,7 @@ from pipeline import metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.labelers.base import CLASSES, Detection, Labeller
 
-BACKENDS = ("classical", "labels", "yolo_world")
+BACKENDS = ("classical", "labels", "yolo_world", "detector")
 
 
 @dataclass
@@ -34,7 +34,7 @@ class PrelabelConfig:
     batch_size: int = 16
     labels_path: str = ""  # backend "labels": a folder of YOLO txt files or a COCO JSON file
     yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
-    weights: str = "models/yolov8s-worldv2.pt"  # backend "yolo_world": local checkpoint
+    weights: str = "models/yolov8s-worldv2.pt"  # yolo_world: local checkpoint; detector: .onnx or detector checkpoint
     prompts: dict[str, list[str]] = field(default_factory=lambda: {"ball": ["soccer ball"], "robot": ["robot"]})
     clip_weights: str = ""  # local CLIP ViT-B/32 file; empty: the checkpoint's own vocabulary
     device: str = "auto"  # auto = CUDA when present, else CPU
@@ -59,7 +59,14 @@ class PrelabelConfig:
         return problems
 
 
-def make_labeller(config: PrelabelConfig) -> Labeller:
+def make_labeller(config: PrelabelConfig, detect=None, ball_share: float = 0.625) -> Labeller:
+    """The configured backend; ``detect`` (the ``detect`` section, a DetectConfig) and ``ball_share``
+    (``patches.ball_share``) are backend detector's candidates and trained scale."""
+    if config.backend == "detector":
+        from pipeline.labelers.detector import DetectorLabeller
+        from pipeline.proposals import DetectConfig
+
+        return DetectorLabeller(Path(config.weights), detect or DetectConfig(), ball_share)
     if config.backend == "classical":
         from pipeline.labelers.classical import ClassicalLabeller
 
@@ -116,13 +123,14 @@ class PrelabelResult:
 
 
 def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Path | None = None,
-             progress: bool = True) -> PrelabelResult:
-    """Label every frame of the store at ``frames_dir``; write the labels table to ``out``."""
+             progress: bool = True, detect=None, ball_share: float = 0.625) -> PrelabelResult:
+    """Label every frame of the store at ``frames_dir``; write the labels table to ``out``.
+    ``detect``, ``ball_share``: see :func:`make_labeller`."""
     start = time.perf_counter()
     frames = store.FramesStore(frames_dir)
     if len(frames) == 0:
         raise InputError(frames_dir, "the frames store holds no frames")
-    labeller = make_labeller(config)
+    labeller = make_labeller(config, detect, ball_share)
     rows: list[dict] = []
     batch: list[tuple[dict, np.ndarray]] = []
     bar = tqdm(total=len(frames), desc="prelabel", unit="frame", disable=None if progress else True)

@@ -7,8 +7,10 @@ returns :class:`Detection` lists, which the ``prelabel`` stage turns into rows o
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -51,6 +53,15 @@ def ball_circle(x1: float, y1: float, x2: float, y2: float, width: int, height: 
     cx = x2 - r if cut["left"] and not cut["right"] else x1 + r if cut["right"] and not cut["left"] else (x1 + x2) / 2
     cy = y2 - r if cut["top"] and not cut["bottom"] else y1 + r if cut["bottom"] and not cut["top"] else (y1 + y2) / 2
     return cx, cy, r
+
+
+def file_hash(path: Path) -> str:
+    """The first 12 hex digits of a weights file's SHA-256: the labeller version a table records."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()[:12]
 
 
 class Labeller(Protocol):

@@ -15,7 +15,6 @@ Vocabulary, in this order, and the labeller says which one it used (``vocabulary
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError, PipelineError
-from pipeline.labelers.base import CLASSES, Detection
+from pipeline.labelers.base import CLASSES, Detection, file_hash
 
 COCO_FALLBACK = {"ball": ["sports ball"], "robot": ["person"]}
 
@@ -46,14 +45,6 @@ def import_ultralytics():
             "`pip install -e \".[yolo-world]\"` (on x86_64 with pip from this project's wheel cache: "
             "`pip install torch==2.14.1 torchvision==0.29.1` first), or use backend classical / labels") from None
     return ultralytics
-
-
-def file_hash(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()[:12]
 
 
 def choose_vocabulary(names: Mapping[int, str], prompts: Mapping[str, Sequence[str]]) -> tuple[dict[int, str], str]:
