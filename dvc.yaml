@@ -532,13 +532,15 @@ stages:
           cache: false
 
   export:
-    desc: The final model of the run chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked) + model card
+    desc: The final model of the run chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked), the proposer -> models/ball_proposer.onnx, + model card
     cmd: >-
       python -m pipeline export --results metrics/results.json --model models/final/final.pt
       --out models/ball_detector.onnx --card models/model_card.md
       --detect reports/detect/metrics.json reports/detect/real.json
+      --proposer models/proposer.pt --proposer-out models/ball_proposer.onnx
     deps:
       - reports/params/check.json
+      - models/proposer.pt
       - metrics/results.json
       - models/finetuned
       - models/final
@@ -569,6 +571,7 @@ stages:
       - export
     outs:
       - models/ball_detector.onnx
+      - models/ball_proposer.onnx
       - models/model_card.md
 
 # One chart per file of each folder (report writes one per initialisation of finetune.inits), each

@@ -260,7 +260,9 @@ def _export(args: argparse.Namespace) -> None:
     config = stage_config(ExportConfig, args.params, "export", {"opset": args.opset})
     result = export(Path(args.results), Path(args.out), Path(args.card), config,
                     Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [],
-                    model=Path(args.model) if args.model else None)
+                    model=Path(args.model) if args.model else None,
+                    proposer=Path(args.proposer) if args.proposer else None,
+                    proposer_onnx=Path(args.proposer_out) if args.proposer_out else None)
     print(result.summary())
 
 
@@ -555,6 +557,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")
     p.add_argument("--opset", type=int, help="override export.opset")
+    p.add_argument("--proposer", help="also export this proposer checkpoint (models/proposer.pt)")
+    p.add_argument("--proposer-out", help="its ONNX file (default: ball_proposer.onnx beside --out)")
     p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics), "
                                                                "for the model card")
     p.set_defaults(run=_export)

@@ -8,7 +8,13 @@ pinned by tests/test_export.py:
     output ball_prob  float32 [N]           P(ball), after the sigmoid
     output xyr        float32 [N, 3]        ball centre x, y and radius as fractions of the patch side
 
-N is a dynamic axis. Exported with the TorchScript-based exporter (``dynamo=False``): the model
+N is a dynamic axis. With the proposer (``models/proposer.pt``, the learned candidates) the
+stage also writes ``models/ball_proposer.onnx``:
+
+    input  frame      float32 [N, 3, H, W]      RGB 0..255, the frame resized to the proposer's input size
+    output map        float32 [N, 4, H/8, W/8]  per cell: ball-centre logit, centre offset x, y (cells), log r (px)
+
+Exported with the TorchScript-based exporter (``dynamo=False``): the model
 is static (no control flow), that exporter needs no extra package (torch 2.13's default,
 ``torch.export``-based one needs ``onnxscript``) and gives a clean graph of Conv / GroupNorm
 (as InstanceNormalization) / Gemm ops; channels_last and addcmul in the PyTorch model leave no
@@ -32,11 +38,13 @@ from torch import nn
 from pipeline import store
 from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.errors import InputError
-from pipeline.models import BallDetector, load_checkpoint, load_into_detector
+from pipeline.models import BallDetector, BallProposer, load_checkpoint, load_into_detector, load_proposer
 
 INPUT = "patch"
 OUTPUTS = ("ball_prob", "xyr")
 BATCH = "N"
+PROPOSER_INPUT = "frame"
+PROPOSER_OUTPUT = "map"
 
 
 @dataclass
@@ -121,6 +129,26 @@ def onnx_bytes(detector: BallDetector, opset: int = 17, metadata: dict | None = 
     return model.SerializeToString()
 
 
+def proposer_onnx_bytes(proposer: BallProposer, opset: int = 17) -> bytes:
+    """The serialised ONNX model of the proposer under the contract above (fixed H, W; N dynamic)."""
+    import onnx
+
+    width, height = proposer.config.input_size
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(proposer.eval(), (torch.rand(2, 3, height, width) * 255,), buf,
+                          input_names=[PROPOSER_INPUT], output_names=[PROPOSER_OUTPUT],
+                          dynamic_axes={PROPOSER_INPUT: {0: BATCH}, PROPOSER_OUTPUT: {0: BATCH}},
+                          opset_version=opset, do_constant_folding=True, dynamo=False)
+    model = onnx.load_from_string(buf.getvalue())
+    model.producer_name = "ssl-ball-pipeline"
+    model.doc_string = (f"Ball proposer: frame float32 [N,3,{height},{width}] RGB 0..255 -> map float32 "
+                        f"[N,4,{height // 8},{width // 8}] (ball-centre logit, offset x, y in cells, log radius in px)")
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
 def ort_session(model: str | Path | bytes, threads: int = 1):
     import onnxruntime as ort
 
@@ -149,19 +177,44 @@ class ExportResult:
     torchscript: Path | None
     max_diff: float
     onnx_bytes: int
+    proposer_onnx: Path | None = None
+    proposer_diff: float = math.nan
 
     def summary(self) -> str:
         ts = f", TorchScript {self.torchscript}" if self.torchscript else ""
+        proposer = (f"; proposer -> {self.proposer_onnx} (max |diff| {self.proposer_diff:.2e})"
+                    if self.proposer_onnx else "")
         return (f"export: {self.checkpoint} -> {self.onnx} ({self.onnx_bytes / 1024:.0f} KiB; ONNX Runtime vs PyTorch "
-                f"max |diff| {self.max_diff:.2e}), card {self.card}{ts}")
+                f"max |diff| {self.max_diff:.2e}), card {self.card}{ts}{proposer}")
+
+
+def export_proposer(checkpoint: str | Path, onnx_path: str | Path, config: ExportConfig, seed: int = 0) -> float:
+    """The proposer checkpoint as ONNX, written atomically after the parity check on random frames;
+    returns the max abs difference of the maps."""
+    proposer = load_proposer(checkpoint)[0]
+    data = proposer_onnx_bytes(proposer, config.opset)
+    width, height = proposer.config.input_size
+    frames = np.random.default_rng(seed).uniform(0, 255, (2, 3, height, width)).astype(np.float32)
+    with torch.inference_mode():
+        want = proposer(torch.from_numpy(frames)).numpy()
+    got = ort_session(data).run([PROPOSER_OUTPUT], {PROPOSER_INPUT: frames})[0]
+    diff = float(np.abs(got - want).max())
+    # The map's logits reach tens: relative to their scale, as the detector's probabilities are.
+    if not diff <= config.tolerance * max(1.0, float(np.abs(want).max())):
+        raise RuntimeError(f"ONNX Runtime differs from PyTorch on the proposer by {diff:.3g}; not exported")
+    with store.atomic_file(onnx_path) as f:
+        f.write(data)
+    return diff
 
 
 def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Path, config: ExportConfig,
            torchscript_path: str | Path | None = None, seed: int = 0,
-           detect_metrics: list[str | Path] = (), model: str | Path | None = None) -> ExportResult:
+           detect_metrics: list[str | Path] = (), model: str | Path | None = None,
+           proposer: str | Path | None = None, proposer_onnx: str | Path | None = None) -> ExportResult:
     """Export the validation-chosen detector, or ``model`` (the final model of that choice); every
     output is written atomically, the ONNX file only after it passed the parity check.
-    ``detect_metrics``: full-frame AP files of the detect stages, for the model card."""
+    ``detect_metrics``: full-frame AP files of the detect stages, for the model card.
+    ``proposer``: also the proposer checkpoint, as ``proposer_onnx``."""
     checkpoint, results = best_checkpoint(results_json)
     if model is not None:
         checkpoint = Path(model)
@@ -185,11 +238,16 @@ def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Pat
             traced = torch.jit.trace(Deployed(detector), torch.from_numpy(patches[:2]))
             with store.atomic_file(ts) as f:
                 torch.jit.save(traced, f)
+    proposer_diff = math.nan
+    if proposer is not None:
+        proposer_onnx = Path(proposer_onnx or Path(onnx_path).with_name("ball_proposer.onnx"))
+        proposer_diff = export_proposer(proposer, proposer_onnx, config, seed)
     card = model_card(checkpoint, results, detector, Path(onnx_path), diff, config, ts,
-                      read_detect_metrics(detect_metrics))
+                      read_detect_metrics(detect_metrics), proposer_onnx if proposer is not None else None)
     with store.atomic_file(card_path, "w") as f:
         f.write(card)
-    return ExportResult(checkpoint, Path(onnx_path), Path(card_path), ts, diff, len(data))
+    return ExportResult(checkpoint, Path(onnx_path), Path(card_path), ts, diff, len(data),
+                        proposer_onnx if proposer is not None else None, proposer_diff)
 
 
 def _num(v, digits: int = 3) -> str:
@@ -199,7 +257,8 @@ def _num(v, digits: int = 3) -> str:
 
 
 def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_path: Path, diff: float,
-               config: ExportConfig, torchscript: Path | None = None, full_frame: list[dict] | None = None) -> str:
+               config: ExportConfig, torchscript: Path | None = None, full_frame: list[dict] | None = None,
+               proposer_onnx: Path | None = None) -> str:
     """The model card (Markdown): what the model is, what it was trained on, how well it does,
     its input / output contract and how to run it."""
     from pipeline.models import count_parameters
@@ -237,7 +296,8 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
     ]
     rows = full_frame_rows(full_frame or [])
     if rows:
-        lines += ["Full-frame ball detection (`python -m pipeline detect`: classical proposals, this model, NMS; "
+        lines += ["Full-frame ball detection (`python -m pipeline detect`: the candidates of the proposals column, "
+                  "this model, NMS; "
                   "one image per frame, circle IoU). The number to judge the model by: unlike the patch metrics "
                   "it does not depend on how negatives were sampled.", "",
                   "| set | " + " | ".join(FULL_FRAME_HEADER) + " |", "|---" * (len(FULL_FRAME_HEADER) + 1) + "|",
@@ -283,9 +343,18 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         f"patches = np.zeros((16, 3, {s}, {s}), np.float32)  # RGB 0..255",
         "ball_prob, xyr = session.run(['ball_prob', 'xyr'], {'patch': patches})",
         "```", "",
-        "Whole frames, with the pipeline's candidate generators (classical or sliding window), batching and NMS:",
+        *([f"The candidates on whole frames: `{proposer_onnx}` (the proposer; same session options). Input "
+           "`frame` float32 [N, 3, H, W] (RGB 0..255, the frame resized to the proposer's input size, "
+           "INTER_AREA); output `map` float32 [N, 4, H/8, W/8]: per cell of the 1/8 grid a ball-centre logit, "
+           "the centre's offset x, y inside the cell (in cells) and log r (input pixels). The 3x3 local maxima of "
+           "the sigmoid, best first, are the balls; each gives windows of side 2 r / ball_share x the scales "
+           "of `detect.learned_scales`, mapped back by the frame's size over H, W.", ""]
+          if proposer_onnx is not None else []),
+        "Whole frames, with the pipeline's candidate generators (learned, classical or sliding window), "
+        "batching and NMS:",
         "", "```sh",
-        f"python -m pipeline detect --model {onnx_path} --input data/frames --out /tmp/detect --draw",
+        f"python -m pipeline detect --model {onnx_path} --input data/frames --out /tmp/detect --draw"
+        + (f" --proposer {proposer_onnx}" if proposer_onnx is not None else ""),
         "```", "",
         "The `--model` of `detect` is this ONNX file or the PyTorch checkpoint; `--labels` (a labels Parquet "
         "table) adds full-frame AP@0.5 and mAP@0.70:0.95 with circle IoU.",

@@ -3,8 +3,9 @@
 Three generators behind one interface (``generator(rgb) -> (K, 3) float64 windows``, with a
 ``name``), built by :func:`make_generator` from the ``detect`` params:
 
-* ``learned`` (default): the proposer stage's network (``pipeline.models.proposer``) on the
-  frame resized to its input size, one pass per frame; its strongest local maxima, best first,
+* ``learned`` (default): the proposer stage's network (``pipeline.models.proposer``; its
+  checkpoint in PyTorch or the exported ``.onnx`` in ONNX Runtime) on the frame resized to its
+  input size, one pass per frame; its strongest local maxima, best first,
   each a circle (centre, radius) that gives windows of side ``2 r / ball_share x m`` for every
   m in ``learned_scales``; at most ``max_candidates`` windows. It learns the balls of your
   labelled frames (far ones, ones on lines, at robots' feet, cut by the frame's edge) where
@@ -157,28 +158,59 @@ class LearnedProposals:
     name = "learned"
 
     def __init__(self, proposer, scales=(0.7, 1.0, 1.4), max_candidates: int = 48, ball_share: float = 0.625):
-        """``proposer``: a BallProposer, or the path of the proposer stage's checkpoint."""
-        from pipeline.models.checkpoint import load_proposer
-
-        self.proposer = load_proposer(proposer)[0] if isinstance(proposer, (str, Path)) else proposer.eval()
+        """``proposer``: a BallProposer, the proposer stage's checkpoint or its exported ``.onnx``."""
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
         self.ball_share = ball_share
         self.peaks = max(1, math.ceil(max_candidates / len(self.scales)))
+        if isinstance(proposer, (str, Path)) and Path(proposer).suffix == ".onnx":
+            self._onnx_session(Path(proposer))
+        else:
+            from pipeline.models.checkpoint import load_proposer
+
+            self.proposer = load_proposer(proposer)[0] if isinstance(proposer, (str, Path)) else proposer.eval()
+            self.input_size = tuple(self.proposer.config.input_size)
+            self._map = self._torch_map
+
+    def _onnx_session(self, path: Path) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
+            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        shape = self.session.get_inputs()[0].shape
+        if self.session.get_inputs()[0].name != "frame" or not all(isinstance(d, int) for d in shape[2:]):
+            raise InputError(path, "not an exported proposer (input 'frame' [N, 3, H, W]; export writes "
+                                   "models/ball_proposer.onnx)")
+        self.input_size = (int(shape[3]), int(shape[2]))
+        self._map = self._onnx_map
+
+    def _torch_map(self, frame: np.ndarray):
+        import torch
+
+        with torch.inference_mode():
+            return self.proposer(torch.from_numpy(frame).permute(2, 0, 1)[None])
+
+    def _onnx_map(self, frame: np.ndarray):
+        import torch
+
+        x = np.ascontiguousarray(frame.transpose(2, 0, 1)[None], np.float32)
+        return torch.from_numpy(self.session.run(["map"], {"frame": x})[0])
 
     def circles(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Proposed balls (K, 3: cx, cy, r in frame pixels) and their probabilities, best first."""
         import cv2
-        import torch
 
         from pipeline.models.proposer import peaks
 
         height, width = rgb.shape[:2]
-        size = self.proposer.config.input_size
-        small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), size, interpolation=cv2.INTER_AREA)
-        with torch.inference_mode():
-            circles, prob = peaks(self.proposer(torch.from_numpy(small).permute(2, 0, 1)[None]), self.peaks)
-        sx, sy = width / size[0], height / size[1]
+        small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), self.input_size, interpolation=cv2.INTER_AREA)
+        circles, prob = peaks(self._map(small), self.peaks)
+        sx, sy = width / self.input_size[0], height / self.input_size[1]
         out = circles[0].double().numpy() * np.array([sx, sy, (sx + sy) / 2])
         return out, prob[0].double().numpy()
 

@@ -191,3 +191,36 @@ def test_bad_inputs_name_the_file(tmp_path):
 def test_export_config_validates():
     assert ExportConfig().validate() == []
     assert any("opset" in p for p in ExportConfig(opset=13).validate())
+
+
+def test_the_proposer_is_exported_beside_the_detector_and_proposes_as_in_pytorch(tmp_path):
+    from pipeline.models import BallProposer, ProposerConfig
+    from pipeline.proposals import LearnedProposals
+
+    torch.manual_seed(0)
+    proposer = BallProposer(ProposerConfig(input_size=(160, 128)))
+    with torch.no_grad():  # BatchNorm statistics away from 0 / 1, so parity sees them
+        for name, b in proposer.named_buffers():
+            if name.endswith("running_mean"):
+                b.normal_(0, 0.5)
+            elif name.endswith("running_var"):
+                b.uniform_(0.5, 2.0)
+    save_checkpoint(tmp_path / "proposer.pt", kind="proposer", extractor_state=proposer.state_dict(),
+                    config=proposer.config)
+    chosen = _checkpoint(tmp_path / "random-0-1.pt")
+    r = export(_results(tmp_path / "results.json", chosen), tmp_path / "ball_detector.onnx", tmp_path / "card.md",
+               ExportConfig(), proposer=tmp_path / "proposer.pt")
+    assert r.proposer_onnx == tmp_path / "ball_proposer.onnx" and r.proposer_diff < 1e-3
+    model = onnx.load(str(r.proposer_onnx))
+    assert [i.name for i in model.graph.input] == ["frame"] and _dims(model.graph.input[0]) == ["N", 3, 128, 160]
+    frames = np.zeros((3, 3, 128, 160), np.float32)
+    assert ort_session(r.proposer_onnx).run(["map"], {"frame": frames})[0].shape == (3, 4, 16, 20)
+    assert "ball_proposer.onnx" in (tmp_path / "card.md").read_text()
+    # detect takes either file: the same candidates.
+    rgb = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    from_torch = LearnedProposals(tmp_path / "proposer.pt", max_candidates=30)(rgb)
+    from_onnx = LearnedProposals(r.proposer_onnx, max_candidates=30)(rgb)
+    assert from_onnx.shape == from_torch.shape == (30, 3)
+    assert np.allclose(from_onnx, from_torch, atol=1e-2)
+    with pytest.raises(InputError, match=r"ball_detector\.onnx: not an exported proposer"):
+        LearnedProposals(tmp_path / "ball_detector.onnx")
