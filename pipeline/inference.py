@@ -71,9 +71,12 @@ def load_scorer(model: str | Path):
         raise InputError(model, "no such model file (a checkpoint .pt or an exported .onnx)")
     if model.suffix == ".onnx":
         return OnnxScorer(model)
-    from pipeline.models import BallDetector, load_checkpoint, load_into_detector
+    from pipeline.models import BallDetector, ModelConfig, load_checkpoint, load_into_detector
 
     ckpt = load_checkpoint(model)
+    if not isinstance(ckpt.config, ModelConfig):
+        raise InputError(model, f"a {ckpt.kind!r} checkpoint, not a detector's (give the patch model: "
+                                "models/final/final.pt or models/ball_detector.onnx)")
     detector = BallDetector(ckpt.config)
     report = load_into_detector(detector, ckpt)
     if report.missing or report.mismatched:

@@ -9,7 +9,8 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
   each a circle (centre, radius) that gives windows of side ``2 r / ball_share x m`` for every
   m in ``learned_scales``; at most ``max_candidates`` windows. It learns the balls of your
   labelled frames (far ones, ones on lines, at robots' feet, cut by the frame's edge) where
-  the classical evidence has fixed rules (``benchmarks/candidates.py`` measures both).
+  the classical evidence has fixed rules (stage ``proposer`` and ``benchmarks/real_frames.py``
+  measure both).
 * ``classical``: where a ball can be, by the classical labeller's own evidence
   (``pipeline.labelers.classical``): the frame's field segmentation, its ball candidates
   (inscribed circles of non-field blobs with dark patches inside), each refined and scored at
@@ -50,7 +51,7 @@ class DetectConfig:
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
     learned_scales: list[float] = field(default_factory=lambda: [0.7, 1.0, 1.4])  # window side x the proposed ball's
     classical_scales: list[float] = field(default_factory=lambda: [0.8, 1.25, 2.0])  # window side x blob size
-    max_candidates: int = 48  # classical windows per frame at most (strongest blobs first)
+    max_candidates: int = 48  # learned / classical windows per frame at most (strongest first)
     sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
     sliding_stride: float = 0.5  # sliding window step / side
     score_threshold: float = 0.1  # detections kept in the table (low: AP integrates over scores)

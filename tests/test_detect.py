@@ -174,6 +174,8 @@ def test_learned_proposals_come_from_a_trained_proposer_checkpoint(tmp_path):
                     config=detector.config)
     with pytest.raises(InputError, match=r"detector\.pt: a 'detector' checkpoint, not a proposer's"):
         make_generator(DetectConfig(proposals="learned", proposer=str(tmp_path / "detector.pt")))
+    with pytest.raises(InputError, match=r"proposer\.pt: a 'proposer' checkpoint, not a detector's"):
+        load_scorer(path)
 
 
 def test_classical_proposals_rank_a_ball_on_a_line_above_field_speckles():
