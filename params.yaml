@@ -135,8 +135,7 @@ proposer:                # the network that proposes ball candidates on whole fr
   splits: [train]        # frames it learns from (every labelled ball); validated on val
   zoom: [0.3, 1.5]       # augmentation: zoom range; below 1 makes far balls of near ones
   reg_weight: 1.0        # L1 of centre offset and log radius against the focal loss
-  # The demo's budget; real frames want more (the README's recipe: 800).
-  train: {steps: 500, batch_size: 16, lr: 0.003, early_stopping: 0, keep: last, fused_kernels: false}
+  train: {steps: 800, batch_size: 16, lr: 0.003, early_stopping: 0, keep: last, fused_kernels: false}
 
 detect:                  # full-frame detection with the patch model
   proposals: learned     # learned (the proposer stage's network), classical (blob + circle evidence) or sliding (dense, slow)

@@ -78,7 +78,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
 PATCH = 32
 # What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
-REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]", "proposer.train.steps=800")
+REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]")
 PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 FRAME_METRICS = ("frame_ap50", "frame_map_70_95", "prelabel_f1")
 
