@@ -432,15 +432,21 @@ def candidates_section(coverage: dict | None) -> Section:
         f"on (ball diameter / window side {lo:.2f}–{hi:.2f}); a ball no window covers can never be detected. "
         f"At most {coverage['max_candidates']} windows a frame (detect.max_candidates). Misses: wrong scale "
         f"(windows hold the centre, none at a trained scale) or no window.")
-    bins = next(iter(next(iter(coverage["splits"].values())).values()))["by_radius"]
+    first = next(iter(next(iter(coverage["splits"].values())).values()))["by_radius"]
+    # The JSON file's keys are sorted as text: back in order of radius ("0-8", "8-16", ..., ">32").
+    bins = sorted(first, key=lambda k: float(k.lstrip(">").split("-")[0]))
     header = ["split", "candidates", "windows / frame", "coverage", *[f"radius {k} px" for k in bins],
               "wrong scale", "no window"]
     rows = []
-    for split, by_generator in coverage["splits"].items():
-        for name, c in by_generator.items():
+    for split in sorted(coverage["splits"], key=lambda k: ("train", "val", "test").index(k) if k in
+                        ("train", "val", "test") else 3):
+        by_generator = coverage["splits"][split]
+        for name in sorted(by_generator, key=lambda g: g != "learned"):
+            c = by_generator[name]
+            cells = [c["by_radius"].get(b, {"balls": 0}) for b in bins]
             rows.append([split, name, f"{c['windows_per_frame']:.1f}", f"{_fmt(c['coverage'], 3)} of {c['balls']}",
-                         *[f"{_fmt(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–"
-                           for v in c["by_radius"].values()], str(c["wrong_scale"]), str(c["no_window"])])
+                         *[f"{_fmt(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–" for v in cells],
+                         str(c["wrong_scale"]), str(c["no_window"])])
     return s.table(Table(header, rows))
 
 

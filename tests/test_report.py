@@ -265,3 +265,23 @@ def test_results_json_round_trip_keeps_nulls(tmp_path):
     _study(tmp_path, inits=("maml",), seeds=(0,), fractions=(1.0,), curves=False)
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["summary"]["1"]["maml"]["f1"]["hi"] is None  # a single seed: no interval, null in JSON
+
+
+def test_the_candidates_section_lists_radius_bins_and_splits_in_order():
+    from pipeline.report import Table, candidates_section
+
+    def cov(value):
+        bins = {k: {"balls": 2, "coverage": value, "covered": 1, "wrong_scale": 1, "no_window": 0}
+                for k in sorted(["0-8", "8-16", "16-32", ">32"])}  # as the JSON file holds them
+        return {"balls": 8, "coverage": value, "covered": 4, "wrong_scale": 4, "no_window": 0, "by_radius": bins,
+                "frames": 2, "windows_per_frame": 48.0, "max_windows": 48}
+
+    coverage = {"trained_scales": [0.44, 0.81], "max_candidates": 48,
+                "splits": {"test": {"classical": cov(0.25), "learned": cov(0.5)},
+                           "val": {"classical": cov(0.25), "learned": cov(0.5)}}}
+    table = next(b for b in candidates_section(coverage).blocks if isinstance(b, Table))
+    assert table.header[4:8] == ["radius 0-8 px", "radius 8-16 px", "radius 16-32 px", "radius >32 px"]
+    assert [r[:2] for r in table.rows] == [["val", "learned"], ["val", "classical"], ["test", "learned"],
+                                           ["test", "classical"]]
+    assert table.rows[0][3] == "0.500 of 8"
+    assert "run the proposer stage" in candidates_section(None).blocks[0]
