@@ -178,11 +178,11 @@ def protocol_patches(frames: dict[str, np.ndarray], labels: pd.DataFrame, frame_
 
 
 def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_share: float, detect: bool,
-          generator=None, prelabel_threshold: float = 0.6) -> dict:
+          generator=None, prelabel_threshold: float = 0.6) -> tuple[dict, pd.DataFrame | None]:
     """Patch metrics on the protocol's patches, and full-frame AP of ``detect`` on the test frames
     (candidates from ``generator``, else the configured generator); with it the ball F1 of its
     detections at ``prelabel_threshold`` (circle IoU >= 0.5): the model as a pre-labeller
-    (``prelabel.backend: detector``)."""
+    (``prelabel.backend: detector``). Returns the metrics and the detections (None without detect)."""
     images, label, true_xyr = patches
     prob, xyr = [], []
     for start in range(0, len(images), 512):
@@ -191,18 +191,18 @@ def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_
         xyr.append(x)
     out = metrics.summarize(np.concatenate(prob), np.concatenate(xyr), label, true_xyr)
     out = {k: out[k] for k in PATCH_METRICS}
-    if detect:
-        result = detect_frames(scorer, ((m, frames[m["frame_id"]]) for m in
-                                        ({"frame_id": f} for f in test_ids)), config, generator=generator,
-                               ball_share=ball_share)
-        mine = labels[labels["frame_id"].isin(test_ids)]
-        ap = frame_ap(result.detections, mine, test_ids)
-        out["frame_ap50"], out["frame_map_70_95"] = ap["ap50"], ap["map_70_95"]
-        counts = frame_outcomes(result.detections, mine, test_ids, prelabel_threshold)[
-            ["hits", "misses", "false_positives"]].sum()
-        errors = counts["misses"] + counts["false_positives"]
-        out["prelabel_f1"] = 2 * counts["hits"] / max(1, 2 * counts["hits"] + errors)
-    return out
+    if not detect:
+        return out, None
+    result = detect_frames(scorer, (({"frame_id": f}, frames[f]) for f in test_ids), config,
+                           generator=generator, ball_share=ball_share)
+    mine = labels[labels["frame_id"].isin(test_ids)]
+    ap = frame_ap(result.detections, mine, test_ids)
+    out["frame_ap50"], out["frame_map_70_95"] = ap["ap50"], ap["map_70_95"]
+    counts = frame_outcomes(result.detections, mine, test_ids, prelabel_threshold)[
+        ["hits", "misses", "false_positives"]].sum()
+    errors = counts["misses"] + counts["false_positives"]
+    out["prelabel_f1"] = 2 * counts["hits"] / max(1, 2 * counts["hits"] + errors)
+    return out, result.detections
 
 
 # ------------------------------------------------------------------------------------ the pipeline's recipe
@@ -391,6 +391,24 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def radius_table(pooled: dict[tuple[str, int], list], labels: pd.DataFrame) -> str:
+    """Full-frame AP per radius bin of each recipe over all test folds together (mean over seeds):
+    a fold holds too few far balls for an AP of its own."""
+    per_recipe: dict[str, list[dict]] = {}
+    for (recipe, _), folds in pooled.items():
+        ids = [f for test_ids, _ in folds for f in test_ids]
+        detections = pd.concat([d for _, d in folds], ignore_index=True)
+        per_recipe.setdefault(recipe, []).append(frame_ap(detections, labels[labels["frame_id"].isin(ids)],
+                                                          ids)["by_radius"])
+    bins = list(next(iter(per_recipe.values()))[0])
+    lines = ["| recipe | " + " | ".join(f"radius {b}" for b in bins) + " |", "|---|" + "---|" * len(bins)]
+    for recipe, runs in per_recipe.items():
+        cells = [f"{np.mean([r[b]['ap50'] for r in runs]):.3f} / {np.mean([r[b]['map_70_95'] for r in runs]):.3f} "
+                 f"({runs[0][b]['balls']})" for b in bins]
+        lines.append(f"| {recipe} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def versus_random(rows: list[dict]) -> str:
     """Each initialisation minus random on the same fold and seed: mean ± 95% half-width over the
     pairs; † where the interval excludes 0 (a difference beyond the fold-and-seed spread)."""
@@ -454,6 +472,7 @@ def main(argv=None) -> int:
               f"(loaded in {time.perf_counter() - started:.0f} s)")
         print("pipeline recipe: params.yaml with " + ", ".join((*REAL_RECIPE, *args.set)))
         rows = []
+        pooled: dict[tuple[str, int], list] = {}  # (recipe, seed) -> each fold's (test frames, detections)
         for k, test_ids in enumerate(folds):
             if args.only_folds is not None and k not in args.only_folds:
                 continue
@@ -494,8 +513,10 @@ def main(argv=None) -> int:
                     model, balls, n = train()
                     seconds = time.perf_counter() - t0
                     scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
-                    result = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
-                                   not args.no_detect, generator, prelabel_threshold)
+                    result, detections = score(scorer, frames, labels, test_ids, patches, detect_config,
+                                               ball_share, not args.no_detect, generator, prelabel_threshold)
+                    if detections is not None:
+                        pooled.setdefault((name, seed), []).append((test_ids, detections))
                     rows.append({"recipe": name, "fold": k, "seed": seed, **result})
                     cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
                     print(f"fold {k} seed {seed} {name:9s} ({n} train patches, {balls} balls, {seconds:.0f} s): "
@@ -508,6 +529,10 @@ def main(argv=None) -> int:
             print()
         if rows:
             print(summary_table(rows))
+        if pooled:
+            print("\nFull-frame AP@0.5 / mAP@.70-.95 per ball radius (px), the test folds pooled (every frame "
+                  "scored by the model that did not see it; balls of other sizes left out as COCO does):\n")
+            print(radius_table(pooled, labels))
         if len(args.inits) > 1 and finetune_stage.RANDOM in args.inits:
             print()
             print(versus_random(rows))

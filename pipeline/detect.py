@@ -221,7 +221,11 @@ def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable
     (0.70:0.05:0.95), one image per frame of ``frame_ids`` (default: every frame that has a
     detection or a labelled ball; pass the frames actually processed, so that a labelled frame
     without detections counts as missed and unprocessed frames do not). Labelled balls with
-    r < ``min_radius`` are left out. NaN APs when there is no labelled ball."""
+    r < ``min_radius`` are left out. NaN APs when there is no labelled ball.
+
+    ``by_radius``: the same APs per bin of ``metrics.RADIUS_BINS`` (ball radius in px), as COCO's
+    small / medium / large: balls outside the bin, detections that take them and unmatched
+    detections of a radius outside it are left out."""
     truth = metrics.label_circles(labels)
     truth = truth[truth["r"] >= min_radius]
     det = detections[["frame_id", "cx", "cy", "r", "score"]]
@@ -237,13 +241,22 @@ def frame_ap(detections: pd.DataFrame, labels: pd.DataFrame, frame_ids: Iterable
     per_tru = [tru_by[i][["cx", "cy", "r"]].to_numpy(np.float64).reshape(-1, 3) if i in tru_by else np.zeros((0, 3))
                for i in ids]
     thresholds = np.asarray(thresholds, np.float64).reshape(-1)
-    aps = metrics.coco_ap(per_det, per_tru, metrics.circle_iou, np.r_[0.5, thresholds]) if ids else \
-        np.full(len(thresholds) + 1, np.nan)
-    out = {"ap50": float(aps[0]), "map_70_95": float(np.mean(aps[1:])) if len(thresholds) else math.nan}
-    for t, ap in zip(thresholds, aps[1:]):
-        out[f"ap{int(round(t * 100)):02d}"] = float(ap)
-    out.update(frames=len(ids), balls=int(sum(len(t) for t in per_tru)),
-               detections=int(sum(len(s) for _, s in per_det)))
+
+    def aps(lo: float = -math.inf, hi: float = math.inf) -> dict:
+        outside = [(t[:, 2] <= lo) | (t[:, 2] > hi) for t in per_tru]
+        values = metrics.coco_ap(per_det, per_tru, metrics.circle_iou, np.r_[0.5, thresholds],
+                                 truths_ignored=outside,
+                                 detections_outside=[(d[:, 2] <= lo) | (d[:, 2] > hi) for d, _ in per_det]) \
+            if ids else np.full(len(thresholds) + 1, np.nan)
+        return {"ap50": float(values[0]), "map_70_95": float(np.mean(values[1:])) if len(thresholds) else math.nan,
+                **{f"ap{int(round(t * 100)):02d}": float(ap) for t, ap in zip(thresholds, values[1:])},
+                "balls": int(sum((~o).sum() for o in outside))}
+
+    out = aps()
+    out.update(frames=len(ids), detections=int(sum(len(s) for _, s in per_det)))
+    out["by_radius"] = {metrics.radius_bin_name(lo, hi): {k: v for k, v in aps(lo, hi).items()
+                                                          if k in ("ap50", "map_70_95", "balls")}
+                        for lo, hi in zip(metrics.RADIUS_BINS[:-1], metrics.RADIUS_BINS[1:])}
     return out
 
 

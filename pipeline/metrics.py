@@ -60,8 +60,7 @@ def match_counts(pred: np.ndarray, scores: np.ndarray, truth: np.ndarray, iou: f
 #
 # Everything below is pure numpy. ``coco_ap`` is one code path for boxes and circles: only the
 # IoU function differs. It reproduces pycocotools' ``COCOeval`` (evaluateImg + accumulate) for a
-# single category, area range "all", no crowd and no ignored ground truth; tests check boxes
-# against pycocotools to 1e-6.
+# single category, any area range and no crowd; tests check boxes against pycocotools to 1e-6.
 # --------------------------------------------------------------------------------------------
 
 #: COCO's 101 recall points, exactly as ``pycocotools.cocoeval.Params.recThrs``.
@@ -141,12 +140,14 @@ def circle_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _PAIRED = {box_iou: paired_box_iou, circle_iou: paired_circle_iou}
 
 
-def average_precision(scores: np.ndarray, matched_tp_flags: np.ndarray, n_gt: int) -> float | np.ndarray:
+def average_precision(scores: np.ndarray, matched_tp_flags: np.ndarray, n_gt: int,
+                      ignored: np.ndarray | None = None) -> float | np.ndarray:
     """COCO 101-point interpolated average precision, exactly as pycocotools ``accumulate``.
 
     ``scores`` (N,) are the detections' confidences, ``matched_tp_flags`` (N,) or (T, N) says
     whether each detection matched a ground truth (one row per IoU threshold), ``n_gt`` is the
-    number of ground truths. Detections are sorted by score, highest first (stable: ties keep
+    number of ground truths; ``ignored`` (same shape as the flags) detections count neither as
+    true nor as false positives (COCO's ``dtIg``). Detections are sorted by score, highest first (stable: ties keep
     their input order); precision ``tp / (tp + fp)`` is made monotone from the right and read at
     the first rank whose recall reaches each of the 101 recall points (``searchsorted`` left),
     0 beyond the highest recall reached; the AP is the mean of those 101 values.
@@ -163,10 +164,11 @@ def average_precision(scores: np.ndarray, matched_tp_flags: np.ndarray, n_gt: in
     if n_gt <= 0:
         out = np.full(len(flags), np.nan)
         return float(out[0]) if one else out
+    skip = np.zeros_like(flags) if ignored is None else np.asarray(ignored, bool).reshape(flags.shape)
     order = np.argsort(-scores, kind="mergesort")
-    tps = flags[:, order]
+    tps, skip = flags[:, order] & ~skip[:, order], skip[:, order]
     tp = np.cumsum(tps, axis=1).astype(float)
-    fp = np.cumsum(~tps, axis=1).astype(float)
+    fp = np.cumsum(~tps & ~skip, axis=1).astype(float)
     n = tps.shape[1]
     out = np.zeros(len(flags))
     if n:
@@ -181,7 +183,8 @@ def average_precision(scores: np.ndarray, matched_tp_flags: np.ndarray, n_gt: in
 
 
 def match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
-                     max_dets: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+                     max_dets: int | None = None, truths_ignored=None,
+                     detections_outside=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """COCO's greedy per-image matching, vectorised over images, thresholds and ground truths.
 
     ``per_image_detections``: one ``(geometries (D, k), scores (D,))`` pair per image;
@@ -192,9 +195,15 @@ def match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
     threshold separately, each detection in turn takes the unmatched ground truth of highest
     IoU with IoU >= min(t, 1 - 1e-10) (ties: the later ground truth, as pycocotools does).
 
-    Returns ``(scores (N,), tp (T, N) bool, n_gt)``: the kept detections in COCO's accumulation
-    order (image by image, sorted by score within each), whether each is a true positive at each
-    threshold, and the total number of ground truths. Feed them to :func:`average_precision`.
+    COCO's area ranges: ``truths_ignored`` (one (G,) bool array per image) marks ground truths
+    outside the range, ``detections_outside`` (one (D,) per image) detections outside it. A
+    detection takes an ignored ground truth only when no other one is left at the threshold, and
+    is then ignored itself, as is an unmatched detection outside the range.
+
+    Returns ``(scores (N,), tp (T, N) bool, ignored (T, N) bool, n_gt)``: the kept detections in
+    COCO's accumulation order (image by image, sorted by score within each), whether each is a
+    true positive and whether it is ignored at each threshold, and the number of ground truths
+    not ignored. Feed them to :func:`average_precision`.
     """
     if len(per_image_detections) != len(per_image_truths):
         raise ValueError(f"{len(per_image_detections)} detection lists for {len(per_image_truths)} truth lists")
@@ -209,9 +218,11 @@ def match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
     for i in range(n_img):
         if len(geoms[i]) != n_det[i]:
             raise ValueError(f"image {i}: {len(geoms[i])} detections but {n_det[i]} scores")
-    n_gt = int(n_tru.sum())
+    gt_ignored = _flags(truths_ignored, n_tru, "truths_ignored")
+    det_outside = _flags(detections_outside, n_det, "detections_outside")
+    n_gt = int((~gt_ignored).sum())
     if n_det.sum() == 0:
-        return np.zeros(0), np.zeros((n_thr, 0), bool), n_gt
+        return np.zeros(0), np.zeros((n_thr, 0), bool), np.zeros((n_thr, 0), bool), n_gt
     dim = next(g.shape[-1] for g in geoms + truths if g.size)
     det_geom = np.concatenate([g.reshape(-1, dim) for g in geoms])
     det_score = np.concatenate(scs)
@@ -224,7 +235,8 @@ def match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
         order, rank = order[rank < max_dets], rank[rank < max_dets]
     kept = np.minimum(n_det, max_dets) if max_dets is not None else n_det
     tp = np.zeros((n_thr, len(order)), bool)
-    gt_geom = np.concatenate([t.reshape(-1, dim) for t in truths]) if n_gt else np.zeros((0, dim))
+    took_ignored = np.zeros((n_thr, len(order)), bool)
+    gt_geom = np.concatenate([t.reshape(-1, dim) for t in truths]) if n_tru.sum() else np.zeros((0, dim))
     gt_start = np.concatenate([[0], np.cumsum(n_tru)[:-1]])
     out_start = np.concatenate([[0], np.cumsum(kept)[:-1]])  # where each image begins in `order`
 
@@ -259,37 +271,58 @@ def match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
                 ious[j, :kept[i], :n_tru[i]] = np.asarray(iou_fn(di, gi), np.float64).reshape(len(di), len(gi))
         ious = np.where(d_valid[:, :, None] & g_valid[:, None, :], ious, -1.0)
         ious = np.where(np.isnan(ious), -1.0, ious)
+        ignored_g = gt_ignored[g_flat] & g_valid                             # (B, G)
+        preference = 2.0 * ~ignored_g[:, None, :]                            # ground truths not ignored first
         taken = np.zeros((b, n_thr, g_max), bool)
         hit = np.zeros((b, n_thr, d_max), bool)
+        hit_ignored = np.zeros((b, n_thr, d_max), bool)
         rows = np.arange(b)[:, None]
         cols = np.arange(n_thr)[None, :]
         for k in range(d_max):
             iou_k = ious[:, None, k, :]                                      # (B, 1, G)
             cand = ~taken & (iou_k >= thr[None, :, None])                    # (B, T, G)
-            value = np.where(cand, iou_k, -np.inf)[:, :, ::-1]
+            value = np.where(cand, iou_k + preference, -np.inf)[:, :, ::-1]
             best = g_max - 1 - np.argmax(value, axis=2)                      # last of equal maxima
             ok = cand.any(axis=2)
             taken[rows, cols, best] |= ok
             hit[:, :, k] = ok
+            hit_ignored[:, :, k] = ok & ignored_g[rows, best]
         flat = d_flat[d_valid]                                               # positions in `order`
         tp[:, flat] = hit.transpose(1, 0, 2)[:, d_valid]
-    return det_score[order], tp, n_gt
+        took_ignored[:, flat] = hit_ignored.transpose(1, 0, 2)[:, d_valid]
+    ignored = took_ignored | (~tp & det_outside[order][None, :])
+    return det_score[order], tp & ~ignored, ignored, n_gt
+
+
+def _flags(per_image, counts: np.ndarray, name: str) -> np.ndarray:
+    """Per-image bool arrays concatenated (all False when ``per_image`` is None)."""
+    if per_image is None:
+        return np.zeros(int(counts.sum()), bool)
+    if len(per_image) != len(counts):
+        raise ValueError(f"{name}: {len(per_image)} arrays for {len(counts)} images")
+    flags = [np.asarray(f, bool).reshape(-1) for f in per_image]
+    for i, (f, n) in enumerate(zip(flags, counts)):
+        if len(f) != n:
+            raise ValueError(f"{name}: image {i} has {len(f)} flags for {n} entries")
+    return np.concatenate(flags) if flags else np.zeros(0, bool)
 
 
 def coco_ap(per_image_detections, per_image_truths, iou_fn=box_iou, thresholds=MAP_THRESHOLDS,
-            max_dets: int | None = None) -> np.ndarray:
+            max_dets: int | None = None, truths_ignored=None, detections_outside=None) -> np.ndarray:
     """COCO average precision per IoU threshold, for boxes or circles through the same code path.
 
     ``per_image_detections``: one ``(geometries (D, k), scores (D,))`` pair per image;
     ``per_image_truths``: one ``(G, k)`` array per image; ``iou_fn``: :func:`box_iou` (x1, y1,
     x2, y2) or :func:`circle_iou` (cx, cy, r), or any pairwise IoU function. A detection can only
-    match a ground truth of its own image. ``max_dets`` per image (None: all), as COCO's maxDets.
+    match a ground truth of its own image. ``max_dets`` per image (None: all), as COCO's maxDets;
+    ``truths_ignored`` / ``detections_outside``: an area range (see :func:`match_detections`).
 
     Returns a (T,) array, AP at each threshold (pycocotools ``eval['precision'][t, :, k, a, m]
     .mean()``); its mean is COCO's AP over those thresholds. NaN when there is no ground truth.
     """
-    scores, tp, n_gt = match_detections(per_image_detections, per_image_truths, iou_fn, thresholds, max_dets)
-    return np.asarray(average_precision(scores, tp, n_gt), np.float64).reshape(-1)
+    scores, tp, ignored, n_gt = match_detections(per_image_detections, per_image_truths, iou_fn, thresholds,
+                                                 max_dets, truths_ignored, detections_outside)
+    return np.asarray(average_precision(scores, tp, n_gt, ignored), np.float64).reshape(-1)
 
 
 def precision_recall_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -415,10 +448,14 @@ def coverage_summary(radii: np.ndarray, outcomes: list[str]) -> dict:
         counts = {c: int((outcomes[mask] == c).sum()) for c in MISS_CAUSES}
         return {"balls": n, "coverage": counts["covered"] / n if n else math.nan, **counts}
 
-    bins = {}
-    for lo, hi in zip(RADIUS_BINS[:-1], RADIUS_BINS[1:]):
-        bins[f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}"] = part((radii > lo) & (radii <= hi))
+    bins = {radius_bin_name(lo, hi): part((radii > lo) & (radii <= hi))
+            for lo, hi in zip(RADIUS_BINS[:-1], RADIUS_BINS[1:])}
     return {**part(np.ones(len(radii), bool)), "by_radius": bins}
+
+
+def radius_bin_name(lo: float, hi: float) -> str:
+    """``"8-16"`` for the bin (8, 16] of ``RADIUS_BINS``, ``">32"`` for the last."""
+    return f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}"
 
 
 def label_circles(labels: pd.DataFrame) -> pd.DataFrame:

@@ -415,11 +415,23 @@ def detection_section(entries: list[dict]) -> Section:
         "with COCO AP on circle IoU, one image per frame. Unlike the patch metrics below, this does not depend "
         "on how the test negatives were sampled.")
     rows = full_frame_rows(entries)
-    if rows:
-        s.table(Table(["set", *FULL_FRAME_HEADER], rows))
-    else:
-        s.p("No full-frame results yet: run the detect-demo / detect-real stages (dvc repro).")
+    if not rows:
+        return s.p("No full-frame results yet: run the detect-demo / detect-real stages (dvc repro).")
+    s.table(Table(["set", *FULL_FRAME_HEADER], rows))
+    by_radius = [(e["name"], e["full_frame"]["by_radius"]) for e in entries if "by_radius" in e.get("full_frame", {})]
+    if by_radius:
+        bins = radius_order({k for _, b in by_radius for k in b})
+        s.p("Per ball radius (px), as COCO's small / medium / large: balls of other sizes, the detections that "
+            "find them and unmatched detections of other sizes are left out. AP@0.5 / mAP@0.70–0.95 (balls).")
+        s.table(Table(["set", *[f"radius {k} px" for k in bins]],
+                      [[name, *[f"{_fmt(b[k]['ap50'], 3)} / {_fmt(b[k]['map_70_95'], 3)} ({b[k]['balls']})"
+                                if b.get(k, {}).get("balls") else "–" for k in bins]] for name, b in by_radius]))
     return s
+
+
+def radius_order(keys) -> list[str]:
+    """Radius-bin names ("0-8", "8-16", ..., ">32") in order of radius (JSON files sort them as text)."""
+    return sorted(keys, key=lambda k: float(k.lstrip(">").split("-")[0]))
 
 
 def candidates_section(coverage: dict | None) -> Section:
@@ -432,9 +444,7 @@ def candidates_section(coverage: dict | None) -> Section:
         f"on (ball diameter / window side {lo:.2f}–{hi:.2f}); a ball no window covers can never be detected. "
         f"At most {coverage['max_candidates']} windows a frame (detect.max_candidates). Misses: wrong scale "
         f"(windows hold the centre, none at a trained scale) or no window.")
-    first = next(iter(next(iter(coverage["splits"].values())).values()))["by_radius"]
-    # The JSON file's keys are sorted as text: back in order of radius ("0-8", "8-16", ..., ">32").
-    bins = sorted(first, key=lambda k: float(k.lstrip(">").split("-")[0]))
+    bins = radius_order(next(iter(next(iter(coverage["splits"].values())).values()))["by_radius"])
     header = ["split", "candidates", "windows / frame", "coverage", *[f"radius {k} px" for k in bins],
               "wrong scale", "no window"]
     rows = []

@@ -332,6 +332,25 @@ def test_frame_ap_equals_hand_computed_values():
     assert math.isnan(frame_ap(dets, labels, ["c"])["ap50"])  # no ball: AP undefined
 
 
+def test_frame_ap_per_radius_bin_leaves_out_the_other_bins():
+    labels = _labels([("a", 100, 100, 5), ("a", 300, 300, 20)])
+    dets = _dets([("a", 500, 100, 6, 0.9),     # a far-ball-sized false positive
+                  ("a", 300, 300, 20, 0.8),    # the near ball, exactly
+                  ("a", 100, 300, 40, 0.7)])   # a false positive of a very near size
+    m = frame_ap(dets, labels, ["a"])
+    # all balls: FP, TP, FP with 2 balls -> 1/2 up to recall 1/2
+    assert m["ap50"] == pytest.approx(51 * 0.5 / 101)
+    bins = m["by_radius"]
+    assert list(bins) == ["0-8", "8-16", "16-32", ">32"]
+    # 0-8: its ball missed, the r 6 false positive counts, the near ball's match is left out
+    assert bins["0-8"]["balls"] == 1 and bins["0-8"]["ap50"] == pytest.approx(0.0)
+    # 16-32: found first; the false positives lie outside the bin and match nothing: left out
+    assert bins["16-32"]["balls"] == 1 and bins["16-32"]["ap50"] == pytest.approx(1.0)
+    assert bins["16-32"]["map_70_95"] == pytest.approx(1.0)
+    assert bins["8-16"]["balls"] == 0 and math.isnan(bins["8-16"]["ap50"])
+    assert sum(b["balls"] for b in bins.values()) == m["balls"] == 2
+
+
 def test_frame_outcomes_count_what_the_overlay_shows():
     labels = _labels([("a", 100, 100, 10), ("a", 200, 100, 10), ("b", 50, 50, 10)])
     dets = _dets([("a", 100, 100, 10, 0.9),  # hit

@@ -156,15 +156,15 @@ def test_coco_ap_greedy_matching_per_image_and_threshold():
         (np.array([[0, 0, 10, 10]]), np.array([0.95])),   # no truth here: FP
         (np.zeros((0, 4)), np.zeros(0)),                 # truth never found
     ]
-    scores, tp, n_gt = match_detections(dets, truths, box_iou, [0.5, 0.85])
-    assert n_gt == 3
+    scores, tp, ignored, n_gt = match_detections(dets, truths, box_iou, [0.5, 0.85])
+    assert n_gt == 3 and not ignored.any()
     np.testing.assert_array_equal(scores, [0.9, 0.8, 0.7, 0.95])   # image by image, by score
     np.testing.assert_array_equal(tp, [[1, 0, 1, 0], [1, 0, 0, 0]])
     ap = coco_ap(dets, truths, box_iou, [0.5, 0.85])
     # t=.5: ranking FP TP FP TP, 3 truths -> precision .5,.5,.5(.33 lifted),.5 at recall 1/3, 2/3
     np.testing.assert_allclose(ap, [(34 * 0.5 + 33 * 0.5) / 101, 34 * 0.5 / 101], atol=1e-12)
     # max_dets=1 keeps only the best detection per image
-    s1, tp1, _ = match_detections(dets, truths, box_iou, [0.5], max_dets=1)
+    s1, tp1, _, _ = match_detections(dets, truths, box_iou, [0.5], max_dets=1)
     np.testing.assert_array_equal(s1, [0.9, 0.95])
     np.testing.assert_array_equal(tp1, [[1, 0]])
 
@@ -216,12 +216,12 @@ def test_coco_ap_vectorised_path_equals_per_image_fallback_and_small_chunks(dim,
     for other in (slow, chunked):
         np.testing.assert_array_equal(fast[0], other[0])
         np.testing.assert_array_equal(fast[1], other[1])
-        assert fast[2] == other[2]
+        assert fast[3] == other[3]
     assert 0 < fast[1].sum() < fast[1].size
 
 
-def _pycocotools_precision(dets, truths, max_dets):
-    """pycocotools' eval['precision'][T, R, 0, 0, M] for xyxy boxes, one category, area "all"."""
+def _pycocotools_precision(dets, truths, max_dets, area_range=(0, 1e10)):
+    """pycocotools' eval['precision'][T, R, 0, 0, M] for xyxy boxes, one category, one area range."""
     coco_mod = pytest.importorskip("pycocotools.coco")
     cocoeval_mod = pytest.importorskip("pycocotools.cocoeval")
     images, anns, results = [], [], []
@@ -241,8 +241,8 @@ def _pycocotools_precision(dets, truths, max_dets):
         dt = gt.loadRes(results)
         ev = cocoeval_mod.COCOeval(gt, dt, iouType="bbox")
         ev.params.maxDets = list(max_dets)
-        ev.params.areaRng = [[0, 1e10]]
-        ev.params.areaRngLbl = ["all"]
+        ev.params.areaRng = [list(area_range)]
+        ev.params.areaRngLbl = ["all"]  # summarize() reads the label "all"
         ev.evaluate()
         ev.accumulate()
         ev.summarize()
@@ -341,3 +341,43 @@ def test_patch_metrics_edge_cases():
         summarize(prob[:5], pred, label, true)
     c = classification_metrics([0.5, 0.49], [1, 1])   # the threshold itself counts as positive
     assert (c["tp"], c["fn"]) == (1, 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("area_range", [(0, 32 ** 2), (32 ** 2, 48 ** 2), (48 ** 2, 1e10)])
+def test_box_coco_ap_in_an_area_range_agrees_with_pycocotools(seed, area_range):
+    """Ground truths outside the range are ignored, detections that take them too, and unmatched
+    detections outside the range: COCO's small / medium / large."""
+    pytest.importorskip("pycocotools")
+    rng = np.random.default_rng(100 + seed)
+    dets, truths = _random_frames(rng, 30, 4)
+    area = lambda b: (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])  # noqa: E731
+    outside = lambda b: (area(b) < area_range[0]) | (area(b) > area_range[1])  # noqa: E731
+    truths_ignored = [outside(g) for g in truths]
+    detections_outside = [outside(d) for d, _ in dets]
+    assert sum(f.sum() for f in truths_ignored) and sum((~f).sum() for f in truths_ignored)
+    precision, iou_thrs, _ = _pycocotools_precision(dets, truths, (1, 10, 100), area_range)
+    ours = coco_ap(dets, truths, box_iou, iou_thrs, truths_ignored=truths_ignored,
+                   detections_outside=detections_outside)
+    np.testing.assert_allclose(ours, precision[:, :, -1].mean(axis=1), atol=1e-6)
+    assert np.abs(ours - coco_ap(dets, truths, box_iou, iou_thrs)).max() > 0.01  # the range matters
+
+
+def test_a_detection_takes_an_ignored_truth_only_when_nothing_else_is_left():
+    truths = [np.array([[0, 0, 10, 10], [0, 0, 10, 9]])]            # the second is outside the range
+    dets = [(np.array([[0, 0, 10, 9], [0, 0, 10, 9.5], [50, 50, 60, 60]]), np.array([0.9, 0.8, 0.7]))]
+    _, tp, ignored, n_gt = match_detections(dets, truths, box_iou, [0.5], truths_ignored=[[False, True]],
+                                            detections_outside=[[False, False, True]])
+    assert n_gt == 1
+    # the first prefers the kept truth despite its exact twin; the second then takes the ignored
+    # one and is ignored; the third matches nothing and lies outside the range: ignored too
+    np.testing.assert_array_equal(tp, [[1, 0, 0]])
+    np.testing.assert_array_equal(ignored, [[0, 1, 1]])
+    assert coco_ap(dets, truths, box_iou, [0.5], truths_ignored=[[False, True]],
+                   detections_outside=[[False, False, True]])[0] == pytest.approx(1.0)
+    # every truth outside the range: nothing to find, AP undefined, the detections that took them ignored
+    _, tp, ignored, n_gt = match_detections(dets, truths, box_iou, [0.5], truths_ignored=[[True, True]])
+    assert n_gt == 0 and not tp.any() and ignored.sum() == 2
+    assert np.isnan(coco_ap(dets, truths, box_iou, [0.5], truths_ignored=[[True, True]])[0])
+    with pytest.raises(ValueError, match="truths_ignored: image 0 has 1 flags for 2 entries"):
+        match_detections(dets, truths, box_iou, [0.5], truths_ignored=[[False]])

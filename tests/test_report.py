@@ -175,7 +175,11 @@ def test_full_frame_detection_comes_first_with_overlays(tmp_path):
     store.write_json(det / "demo.json", {"name": "demo test frames", "generator": "classical", "frames": 12,
                                          "candidates_per_frame": {"mean": 40.0},
                                          "full_frame": {"ap50": 0.4321, "ap75": 0.2, "map_70_95": 0.1234,
-                                                        "frames": 12, "balls": 7}})
+                                                        "frames": 12, "balls": 7, "by_radius": {  # sorted as text
+                                                            ">32": {"ap50": 0.9, "map_70_95": 0.5, "balls": 2},
+                                                            "0-8": {"ap50": 0.1, "map_70_95": 0.0, "balls": 5},
+                                                            "8-16": {"ap50": None, "map_70_95": None,
+                                                                     "balls": 0}}}})
     store.write_json(det / "real.json", {"name": "RoboEireann", "skipped": "skipped: ../x not present"})
     (det / "demo" / "overlays").mkdir(parents=True)
     cv2.imwrite(str(det / "demo" / "overlays" / "f1.png"), np.zeros((48, 64, 3), np.uint8))
@@ -202,6 +206,8 @@ def test_full_frame_detection_comes_first_with_overlays(tmp_path):
     assert first_section.startswith("Full-frame ball detection")
     assert "| demo test frames | 12 | 12 | 7 | 0.432 | 0.200 | 0.123 | classical | 40.0 |" in first_section
     assert "| RoboEireann | skipped: ../x not present |" in first_section
+    assert "| set | radius 0-8 px | radius 8-16 px | radius >32 px |" in first_section
+    assert "| demo test frames | 0.100 / 0.000 (5) | – | 0.900 / 0.500 (2) |" in first_section
     page = result.html.read_text()
     assert page.index("Full-frame ball detection") < page.index("<h2>Plots</h2>")
     assert "detect/demo/overlays/f1.png" in page.replace("../", "")
