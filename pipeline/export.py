@@ -38,6 +38,7 @@ from torch import nn
 from pipeline import store
 from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.errors import InputError
+from pipeline.inference import ort_session
 from pipeline.models import BallDetector, BallProposer, load_checkpoint, load_into_detector, load_proposer
 
 INPUT = "patch"
@@ -149,17 +150,6 @@ def proposer_onnx_bytes(proposer: BallProposer, opset: int = 17) -> bytes:
     return model.SerializeToString()
 
 
-def ort_session(model: str | Path | bytes, threads: int = 1):
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    source = model if isinstance(model, bytes) else str(model)
-    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
-
-
 def parity(detector: BallDetector, session, patches: np.ndarray) -> float:
     """Max abs difference of both outputs, ONNX Runtime vs PyTorch, on float patches [N, 3, S, S]."""
     patches = np.ascontiguousarray(patches, np.float32)
@@ -197,7 +187,7 @@ def export_proposer(checkpoint: str | Path, onnx_path: str | Path, config: Expor
     frames = np.random.default_rng(seed).uniform(0, 255, (2, 3, height, width)).astype(np.float32)
     with torch.inference_mode():
         want = proposer(torch.from_numpy(frames)).numpy()
-    got = ort_session(data).run([PROPOSER_OUTPUT], {PROPOSER_INPUT: frames})[0]
+    got = ort_session(data, threads=1).run([PROPOSER_OUTPUT], {PROPOSER_INPUT: frames})[0]
     diff = float(np.abs(got - want).max())
     # The map's logits reach tens: relative to their scale, as the detector's probabilities are.
     if not diff <= config.tolerance * max(1.0, float(np.abs(want).max())):
@@ -225,7 +215,7 @@ def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Pat
     size = detector.config.patch_size
     rng = np.random.default_rng(seed)
     patches = rng.uniform(0, 255, (32, 3, size, size)).astype(np.float32)
-    diff = parity(detector, ort_session(data), patches)
+    diff = parity(detector, ort_session(data, threads=1), patches)
     if not diff <= config.tolerance:
         raise RuntimeError(f"ONNX Runtime differs from PyTorch by {diff:.3g} > {config.tolerance:g}; not exported")
     with store.atomic_file(onnx_path) as f:

@@ -44,17 +44,7 @@ class OnnxScorer:
     """The exported model (``pipeline.export``) in ONNX Runtime, same call as :class:`TorchScorer`."""
 
     def __init__(self, path: str | Path, threads: int = 0):
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
-            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        self.session = ort_session(path, threads)
         shape = self.session.get_inputs()[0].shape
         self.patch_size = int(shape[2])
 
@@ -62,6 +52,28 @@ class OnnxScorer:
         x = np.ascontiguousarray(patches.transpose(0, 3, 1, 2), np.float32)
         prob, xyr = self.session.run(["ball_prob", "xyr"], {"patch": x})
         return prob, xyr
+
+
+def ort_session(model: str | Path | bytes, threads: int = 0):
+    """An ONNX Runtime CPU session of an exported model (a file, or its bytes before they are
+    written), every graph optimisation on. ``threads``: intra-op threads with one inter-op
+    thread (1 as on the robot); 0 leaves ONNX Runtime's defaults. One place, so the scorer, the
+    learned proposals and export's parity check run a model alike."""
+    where = "the ONNX model in memory" if isinstance(model, bytes) else model
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise InputError(where, f"onnxruntime is not installed ({e}); pip install onnxruntime") from None
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(model if isinstance(model, bytes) else str(model), options,
+                                    providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
+        raise InputError(where, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
 
 
 def load_scorer(model: str | Path):

@@ -174,15 +174,9 @@ class LearnedProposals:
             self._map = self._torch_map
 
     def _onnx_session(self, path: Path) -> None:
-        import onnxruntime as ort
+        from pipeline.inference import ort_session
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
-            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        self.session = ort_session(path, threads=1)
         shape = self.session.get_inputs()[0].shape
         if self.session.get_inputs()[0].name != "frame" or not all(isinstance(d, int) for d in shape[2:]):
             raise InputError(path, "not an exported proposer (input 'frame' [N, 3, H, W]; export writes "

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.export import ExportConfig, best_checkpoint, export, load_detector, ort_session, parity
+from pipeline.export import ExportConfig, best_checkpoint, export, load_detector, parity
+from pipeline.inference import ort_session
 from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
 from pipeline.patches import _crop, hard_candidates
 
