@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import logging
@@ -42,6 +43,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -154,8 +156,47 @@ def epoch_generator(seed: int, epoch: int) -> torch.Generator:
 # Data
 
 
+class _InMemory:
+    """What :class:`PatchData` and :class:`FrameData` share: dataclass fields that are either
+    tensors on one device, ``images`` [N, ...] first, or per-item numpy metadata, and one way
+    from an index to them, so a subset or a batch means the same rows in both.
+    ``TARGETS``: the key of each label tensor in a batch -> its field."""
+
+    TARGETS: ClassVar[dict[str, str]] = {}
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.images.device
+
+    def subset(self, index):
+        """The items at ``index`` (integer positions or a boolean mask), as the same type."""
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)
+        t = torch.from_numpy(index.astype(np.int64)).to(self.device)
+        return self._map(lambda v: v[t], lambda v: v[index])
+
+    def to(self, device: torch.device | str):
+        return self._map(lambda v: v.to(device), lambda v: v)
+
+    def _map(self, tensor: Callable, array: Callable):
+        """A copy with ``tensor`` applied to every tensor field and ``array`` to the numpy ones."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return type(self)(**{k: tensor(v) if isinstance(v, torch.Tensor) else array(v) for k, v in values.items()})
+
+    def batch(self, index: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """(uint8 images, {target: tensor}) of the items at ``index``, on the data's device."""
+        if not isinstance(index, torch.Tensor):
+            index = torch.from_numpy(np.asarray(index, dtype=np.int64))
+        index = index.to(self.device, non_blocking=True)
+        return self.images[index], {key: getattr(self, name)[index] for key, name in self.TARGETS.items()}
+
+
 @dataclass
-class PatchData:
+class PatchData(_InMemory):
     """Patches held in memory: ``images`` uint8 [N, 3, S, S] (channels_last), ``labels`` int64 [N] (1 ball),
     ``xyr`` float32 [N, 3] (fractions of the side, NaN where no ball), plus per-patch numpy
     metadata (ids, conditions, split). Index it with an array to get a subset."""
@@ -166,13 +207,7 @@ class PatchData:
     patch_ids: np.ndarray
     conditions: np.ndarray
     splits: np.ndarray  # "train" / "val" / "test", or "" where unknown
-
-    def __len__(self) -> int:
-        return self.images.shape[0]
-
-    @property
-    def device(self) -> torch.device:
-        return self.images.device
+    TARGETS: ClassVar[dict[str, str]] = {"label": "labels", "xyr": "xyr"}
 
     @property
     def size(self) -> int:
@@ -206,31 +241,12 @@ class PatchData:
                    xyr=torch.from_numpy(np.array(xyr, dtype=np.float32)), patch_ids=patches["patch_id"].to_numpy(str),
                    conditions=cond, splits=np.asarray(split, dtype=str))
 
-    def subset(self, index) -> PatchData:
-        index = np.asarray(index)
-        if index.dtype == bool:
-            index = np.flatnonzero(index)
-        t = torch.from_numpy(index.astype(np.int64)).to(self.device)
-        return PatchData(self.images[t], self.labels[t], self.xyr[t], self.patch_ids[index],
-                         self.conditions[index], self.splits[index])
-
     def split(self, name: str) -> PatchData:
         return self.subset(self.splits == name)
 
-    def to(self, device: torch.device | str) -> PatchData:
-        return PatchData(self.images.to(device), self.labels.to(device), self.xyr.to(device),
-                         self.patch_ids, self.conditions, self.splits)
-
-    def batch(self, index: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """(uint8 images [B, 3, S, S], {"label", "xyr"}) of the patches at ``index``, on the data's device."""
-        if not isinstance(index, torch.Tensor):
-            index = torch.from_numpy(np.asarray(index, dtype=np.int64))
-        index = index.to(self.device, non_blocking=True)
-        return self.images[index], {"label": self.labels[index], "xyr": self.xyr[index]}
-
 
 @dataclass
-class FrameData:
+class FrameData(_InMemory):
     """Whole frames held in memory for the proposer, with the interface :func:`fit` drives:
     ``images`` uint8 [N, 3, H, W] (every frame resized to one size), ``balls`` float32 [N, M, 3]
     (cx, cy, r in the resized frame's pixels; NaN rows pad frames with fewer balls), ids."""
@@ -238,13 +254,7 @@ class FrameData:
     images: torch.Tensor
     balls: torch.Tensor
     frame_ids: np.ndarray
-
-    def __len__(self) -> int:
-        return self.images.shape[0]
-
-    @property
-    def device(self) -> torch.device:
-        return self.images.device
+    TARGETS: ClassVar[dict[str, str]] = {"balls": "balls"}
 
     @property
     def labels_np(self) -> np.ndarray:
@@ -273,22 +283,6 @@ class FrameData:
         stacked = np.stack(images) if images else np.zeros((0, height, width, 3), np.uint8)
         return cls(torch.from_numpy(stacked).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(padded),
                    np.asarray(ids, dtype=str))
-
-    def subset(self, index) -> FrameData:
-        index = np.asarray(index)
-        if index.dtype == bool:
-            index = np.flatnonzero(index)
-        t = torch.from_numpy(index.astype(np.int64)).to(self.device)
-        return FrameData(self.images[t], self.balls[t], self.frame_ids[index])
-
-    def to(self, device: torch.device | str) -> FrameData:
-        return FrameData(self.images.to(device), self.balls.to(device), self.frame_ids)
-
-    def batch(self, index: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        if not isinstance(index, torch.Tensor):
-            index = torch.from_numpy(np.asarray(index, dtype=np.int64))
-        index = index.to(self.device, non_blocking=True)
-        return self.images[index], {"balls": self.balls[index]}
 
 
 def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
