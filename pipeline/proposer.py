@@ -65,16 +65,6 @@ def frame_circles(labels: pd.DataFrame) -> dict[str, np.ndarray]:
     return {str(k): g[["cx", "cy", "r"]].to_numpy(np.float64) for k, g in circles.groupby("frame_id", sort=False)}
 
 
-def frame_splits(manifest: str | Path) -> pd.Series:
-    """Split of every frame of a split stage's ``manifest.csv`` (frame id -> train / val / test)."""
-    manifest = Path(manifest)
-    try:
-        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
-    except (OSError, ValueError) as exc:
-        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
-    return table.drop_duplicates("frame_id").set_index("frame_id")["split"].sort_index()
-
-
 def train_proposer(data: FrameData, splits: np.ndarray, params: ProposerParams, train_config: TrainConfig,
                    out: Path, curves: Path | None = None, resume: bool = False, progress: bool = True) -> BallProposer:
     """Fit a proposer on the frames of ``params.splits``, validating on the val frames; written to ``out``."""
@@ -121,7 +111,7 @@ def proposer_stage(frames_dir: Path, labels_path: Path, manifest: Path, out: Pat
     patches = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     labels = store.read_table(labels_path, schema.LABELS)
     circles = frame_circles(labels)
-    splits = frame_splits(manifest)
+    splits = store.frame_splits(manifest)
     frames = store.FramesStore(frames_dir)
     known = set(frames.index["frame_id"])
     missing = sorted(set(splits.index) - known)

@@ -352,13 +352,24 @@ class FramesStore:
         return next(self.frames([frame_id]))[1]
 
 
+def _manifest_frames(manifest: Path) -> pd.DataFrame:
+    """The frame_id and split columns of a split stage's ``manifest.csv`` (one row per patch)."""
+    try:
+        return pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
+    except (OSError, ValueError) as exc:
+        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+
+
+def frame_splits(manifest: str | Path) -> pd.Series:
+    """Split of every frame of a split stage's ``manifest.csv`` (frame id -> train / val / test)."""
+    table = _manifest_frames(Path(manifest))
+    return table.drop_duplicates("frame_id").set_index("frame_id")["split"].sort_index()
+
+
 def split_frame_ids(manifest: str | Path, split: str) -> set[str]:
     """Frame ids of one split of a split stage's ``manifest.csv`` (its patches' frames)."""
     manifest = Path(manifest)
-    try:
-        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
-    except (OSError, ValueError) as exc:
-        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+    table = _manifest_frames(manifest)
     ids = set(table.loc[table["split"] == split, "frame_id"])
     if not ids:
         raise InputError(manifest, f"no frames in split {split!r} (splits: {sorted(set(table['split']))})")
