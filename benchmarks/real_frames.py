@@ -60,7 +60,6 @@ from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes, iter_frames  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
-from pipeline.evaluate import interval  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
@@ -403,7 +402,7 @@ def versus_random(rows: list[dict]) -> str:
         diff = part.set_index(["fold", "seed"])[columns] - base.loc[part.set_index(["fold", "seed"]).index, columns]
         cells = []
         for c in columns:
-            iv = interval(diff[c].tolist())  # the study's own t-interval (pipeline.evaluate)
+            iv = metrics.interval(diff[c].tolist())  # the study's own t-interval (pipeline.metrics)
             mark = " †" if iv["lo"] > 0 or iv["hi"] < 0 else ""  # NaN for a single pair: never marked
             cells.append(f"{iv['mean']:+.3f} ± {(iv['hi'] - iv['lo']) / 2:.3f}{mark}")
         lines.append(f"| {recipe.removeprefix('pipeline ')} | {len(diff)} | " + " | ".join(cells) + " |")

@@ -392,9 +392,9 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
                    "config": dict(config.__dict__), "problems": problems[:100]}
         if result.metrics is not None:
             summary = {"full_frame": result.metrics, **summary}
-        store.write_json(tmp / "summary.json", _finite(summary))
+        store.write_json(tmp / "summary.json", store.finite(summary))
     if metrics_path is not None and result.metrics is not None:
-        store.write_json(metrics_path, _finite({"name": name, "model": str(model), "full_frame": result.metrics,
+        store.write_json(metrics_path, store.finite({"name": name, "model": str(model), "full_frame": result.metrics,
                                                 "generator": result.generator, "frames": len(result.frames),
                                                 "candidates_per_frame": summary["candidates_per_frame"]}))
     return result
@@ -442,8 +442,3 @@ def full_frame_rows(entries: list[dict]) -> list[list[str]]:
 def _fmt3(v) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
 
-
-def _finite(value):
-    from pipeline.evaluate import _finite as finite
-
-    return finite(value)

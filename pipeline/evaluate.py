@@ -12,7 +12,6 @@ initialisation is chosen on the validation loss, never on test.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,25 +28,6 @@ from pipeline.models.task import DetectionTask
 from pipeline.training import PatchData
 
 REPORTED = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
-# Two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom (95% intervals over seeds).
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
-
-
-def interval(values: list[float]) -> dict:
-    """Mean and 95% t-interval of ``values`` (NaN interval for a single value)."""
-    v = np.array([x for x in values if x is not None and math.isfinite(x)], float)
-    if len(v) == 0:
-        return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 0}
-    mean = float(v.mean())
-    if len(v) < 2:
-        return {"mean": mean, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 1}
-    sd = float(v.std(ddof=1))
-    half = (_T975[len(v) - 2] if len(v) - 1 <= len(_T975) else 1.96) * sd / math.sqrt(len(v))
-    return {"mean": mean, "lo": mean - half, "hi": mean + half, "sd": sd, "n": int(len(v))}
-
-
 @torch.no_grad()
 def predict(detector: BallDetector, images: torch.Tensor, batch_size: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
     """(ball logits [N], predicted x, y, r [N, 3]) of raw RGB patches, on the CPU."""
@@ -163,10 +143,10 @@ def _aggregate(runs: list[dict]) -> dict:
         mine = [r for r in runs if r["fraction"] == fraction]
         inits = sorted({r["init"] for r in mine}, key=lambda i: (i != "random", i))
         key = f"{fraction:g}"
-        summary[key] = {i: {m: interval([r["test"][m] for r in mine if r["init"] == i]) for m in REPORTED}
+        summary[key] = {i: {m: metrics.interval([r["test"][m] for r in mine if r["init"] == i]) for m in REPORTED}
                         for i in inits}
         for i in inits:
-            summary[key][i]["hard_negatives_f1"] = interval(
+            summary[key][i]["hard_negatives_f1"] = metrics.interval(
                 [r["test"]["hard_negatives"]["f1"] for r in mine if r["init"] == i])
         base = {r["seed"]: r for r in mine if r["init"] == "random"}
         if base:
@@ -177,7 +157,7 @@ def _aggregate(runs: list[dict]) -> dict:
                 pairs = [(r, base[r["seed"]]) for r in mine if r["init"] == i and r["seed"] in base]
                 versus[key][i] = {}
                 for m in REPORTED:
-                    d = interval([a["test"][m] - b["test"][m] for a, b in pairs])
+                    d = metrics.interval([a["test"][m] - b["test"][m] for a, b in pairs])
                     d["beyond_seed_spread"] = bool(d["n"] >= 2 and (d["lo"] > 0 or d["hi"] < 0))
                     versus[key][i][m] = d
     top = fractions[-1]
@@ -194,19 +174,8 @@ def _aggregate(runs: list[dict]) -> dict:
 
 
 def write(result: EvaluateResult, results_json: Path, predictions: Path) -> None:
-    store.write_json(results_json, _finite(result.results))
+    store.write_json(results_json, store.finite(result.results))
     store.write_table(predictions, result.predictions, schema.PREDICTIONS)
-
-
-def _finite(value):
-    """JSON without NaN (not valid JSON; DVC's metrics reader refuses it): NaN -> null."""
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def evaluate_images(model: Path, images: Path, labels: Path, patches_config, refine_config,
@@ -238,5 +207,5 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
     data = PatchData.from_table(table)
     scores, _ = patch_metrics(detector, data, table["kind"].to_numpy(), checkpoint_task(ckpt.extra))
     kinds = table["kind"].to_numpy()
-    return _finite({"model": str(model), "images": str(images), "labels": str(labels),
+    return store.finite({"model": str(model), "images": str(images), "labels": str(labels),
                     "frames": int(len(imported.frames)), "protocol": _protocol(data, kinds), **scores})

@@ -1,4 +1,5 @@
-"""Geometry and detection metrics shared by every stage that compares boxes or circles."""
+"""Geometry and detection metrics shared by every stage that compares boxes or circles, and the
+seed interval (mean and 95% t-interval) every table of results reports."""
 
 from __future__ import annotations
 
@@ -432,3 +433,22 @@ def label_circles(labels: pd.DataFrame) -> pd.DataFrame:
     b[no_circle, 6] = ((b[no_circle, 2] - b[no_circle, 0]) + (b[no_circle, 3] - b[no_circle, 1])) / 4
     return pd.DataFrame({"frame_id": balls["frame_id"].astype(str).to_numpy(), "cx": b[:, 4], "cy": b[:, 5],
                          "r": b[:, 6]})
+
+
+# Two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom (95% intervals over seeds).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def interval(values: list[float]) -> dict:
+    """Mean and 95% t-interval of ``values`` (NaN interval for a single value)."""
+    v = np.array([x for x in values if x is not None and math.isfinite(x)], float)
+    if len(v) == 0:
+        return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 0}
+    mean = float(v.mean())
+    if len(v) < 2:
+        return {"mean": mean, "lo": math.nan, "hi": math.nan, "sd": math.nan, "n": 1}
+    sd = float(v.std(ddof=1))
+    half = (_T975[len(v) - 2] if len(v) - 1 <= len(_T975) else 1.96) * sd / math.sqrt(len(v))
+    return {"mean": mean, "lo": mean - half, "hi": mean + half, "sd": sd, "n": int(len(v))}

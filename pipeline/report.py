@@ -140,12 +140,12 @@ def section_html(s: Section) -> str:
 
 
 def _num(x) -> float:
-    """A JSON number (null for NaN, see evaluate._finite) as a float."""
+    """A JSON number (null for NaN, see store.finite) as a float."""
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
 
 
 def fmt_interval(iv: dict | None, digits: int = 4, sign: bool = False, n_expected: int | None = None) -> str:
-    """``mean ± half-width`` of an interval dict (evaluate.interval); just the mean for n=1;
+    """``mean ± half-width`` of an interval dict (metrics.interval); just the mean for n=1;
     ``(n=k)`` appended when k differs from ``n_expected`` (or always when that is None and k=1)."""
     if not iv:
         return "—"
@@ -185,12 +185,6 @@ def colour(init: str, inits: list[str]) -> str:
     return _EXTRA_COLOURS[extra.index(init) % len(_EXTRA_COLOURS)] if init in extra else "black"
 
 
-def _interval(values: list[float]) -> dict:
-    from pipeline.evaluate import interval  # one definition of the seed interval
-
-    return interval(values)
-
-
 def per_condition(results: dict, fraction: str) -> dict[str, dict[str, dict[str, dict]]]:
     """{init: {condition: {"f1": interval, "map_70_95": interval, "n": patches}}} over seeds at ``fraction``."""
     runs = [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
@@ -201,7 +195,7 @@ def per_condition(results: dict, fraction: str) -> dict[str, dict[str, dict[str,
         out[init] = {}
         for c in conditions:
             rows = [r["test"]["per_condition"][c] for r in mine if c in r["test"].get("per_condition", {})]
-            out[init][c] = {m: _interval([_num(x.get(m)) for x in rows]) for m in ("f1", "map_70_95")}
+            out[init][c] = {m: metrics.interval([_num(x.get(m)) for x in rows]) for m in ("f1", "map_70_95")}
             out[init][c]["n"] = int(rows[0].get("n", 0)) if rows else 0
     return out
 

@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import errno
 import json
+import math
 import os
 import re
 import shutil
@@ -227,6 +228,17 @@ def write_json(path: str | Path, data) -> None:
     with atomic_file(path, "w") as f:
         json.dump(data, f, indent=2, sort_keys=True)
         f.write("\n")
+
+
+def finite(value):
+    """JSON without NaN (not valid JSON; DVC's metrics reader refuses it): NaN -> null."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def write_table(path: str | Path, rows: list[dict] | pd.DataFrame, table_schema: pa.Schema) -> None:

@@ -12,7 +12,8 @@ from synthetic import synthetic_splits
 
 from pipeline import imaging
 from pipeline.errors import InputError
-from pipeline.evaluate import evaluate, evaluate_images, interval
+from pipeline.evaluate import evaluate, evaluate_images
+from pipeline.metrics import interval
 from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subsets
 from pipeline.models import ModelConfig, load_checkpoint
 from pipeline.patches import PatchesConfig
