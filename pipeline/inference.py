@@ -4,7 +4,7 @@ What stage ``detect``, the detector pre-labeller and the benchmarks share; it re
 the model and writes nothing.
 
 Per frame: candidate windows (``pipeline.proposals``) -> each cut to S x S exactly as the patches
-stage cuts training patches (``patches._crop``) -> the model in batches -> per window a ball
+stage cuts training patches (``windows.crop``) -> the model in batches -> per window a ball
 probability and a circle, mapped back to frame pixels (cx = window_x + x * side, ...) -> score
 threshold -> greedy NMS on circle IoU -> re-centred views (:func:`detect_frame`).
 """
@@ -17,8 +17,8 @@ import numpy as np
 
 from pipeline import metrics
 from pipeline.errors import InputError
-from pipeline.patches import _crop, ball_window
 from pipeline.proposals import MIN_SIDE, DetectConfig
+from pipeline.windows import ball_window, crop
 
 
 # ------------------------------------------------------------------------------ the model
@@ -101,7 +101,7 @@ def crop_windows(rgb: np.ndarray, windows: np.ndarray, size: int) -> np.ndarray:
     """uint8 patches (K, size, size, 3) of the windows (K, 3: x0, y0, side), cut as patches does."""
     out = np.empty((len(windows), size, size, 3), np.uint8)
     for i, (x0, y0, side) in enumerate(np.asarray(windows, np.float64).tolist()):
-        out[i] = _crop(rgb, x0, y0, side, size)
+        out[i] = crop(rgb, x0, y0, side, size)
     return out
 
 

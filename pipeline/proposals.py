@@ -15,7 +15,7 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
   (``pipeline.labelers.classical``): the frame's field segmentation, its ball candidates
   (inscribed circles of non-field blobs with dark patches inside), each refined and scored at
   full resolution (``ClassicalLabeller.ball_evidence``); ranked (1) scored circles, best first,
-  (2) scale-normalised LoG blobs (``patches.hard_candidates``, dark or white spots) on the
+  (2) scale-normalised LoG blobs (``windows.hard_candidates``, dark or white spots) on the
   field, (3) the circles the labeller's hard rules reject. Each blob of radius r gives windows
   of side ``2 r / ball_share x m`` for every m in ``classical_scales`` (multi-scale: the radius
   is an estimate), placed exactly as the patches stage places a positive around a ball.
@@ -37,7 +37,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
-from pipeline.patches import ball_window, hard_candidates
+from pipeline.windows import ball_window, hard_candidates
 
 GENERATORS = ("learned", "classical", "sliding")
 MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify

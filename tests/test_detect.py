@@ -36,8 +36,8 @@ from pipeline.metrics import circle_iou
 from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
-from pipeline.patches import _crop
-from pipeline.proposals import ClassicalProposals, SlidingProposals, ball_window, make_generator
+from pipeline.proposals import ClassicalProposals, SlidingProposals, make_generator
+from pipeline.windows import ball_window, crop
 
 BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
 
@@ -210,7 +210,7 @@ def test_windows_are_placed_and_cut_as_the_patches_stage_does():
     windows = np.array([[10.5, 20.25, 40.0], [-5.0, 200.0, 64.0], [100.0, 100.0, 16.0]])
     patches = crop_windows(rgb, windows, 32)
     for p, (x, y, s) in zip(patches, windows):
-        assert np.array_equal(p, _crop(rgb, x, y, s, 32))
+        assert np.array_equal(p, crop(rgb, x, y, s, 32))
 
 
 def test_detections_map_window_coordinates_back_to_the_frame():

@@ -14,7 +14,7 @@ from pipeline.errors import InputError
 from pipeline.export import ExportConfig, best_checkpoint, export, load_detector, parity
 from pipeline.inference import ort_session
 from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
-from pipeline.patches import _crop, hard_candidates
+from pipeline.windows import crop, hard_candidates
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -102,12 +102,12 @@ def test_onnx_runtime_equals_pytorch_on_random_patches(exported):
 
 
 def _real_patches(frames: list[np.ndarray], per_frame: int = 12) -> np.ndarray:
-    """Patches cut from frames as the pipeline cuts them (window at ball-like blobs, ``_crop``)."""
+    """Patches cut from frames as the pipeline cuts them (window at ball-like blobs, ``windows.crop``)."""
     out = []
     for rgb in frames:
         for cx, cy, r in hard_candidates(rgb, limit=per_frame):
             side = max(4 * max(r, 3.0), 8.0)
-            out.append(_crop(rgb, cx - side / 2, cy - side / 2, side, 32))
+            out.append(crop(rgb, cx - side / 2, cy - side / 2, side, 32))
     return np.stack(out).transpose(0, 3, 1, 2).astype(np.float32)
 
 

@@ -19,11 +19,11 @@ from pipeline.patches import (
     cut_patches,
     frame_balls,
     frame_robots,
-    hard_candidates,
     patch_pixels,
     read_patches,
 )
 from pipeline.store import FramesStore, write_table
+from pipeline.windows import hard_candidates
 
 META = {"frame_id": "f_upper_000001", "source": "f", "camera": "upper", "condition": "indoor"}
 
