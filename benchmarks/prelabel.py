@@ -29,7 +29,7 @@ import pandas as pd  # noqa: E402
 
 from pipeline import imaging, schema  # noqa: E402
 from pipeline.labelers.classical import ClassicalLabeller  # noqa: E402
-from pipeline.patches import PatchesConfig, cut_frame, frame_balls  # noqa: E402
+from pipeline.patchset import PatchesConfig, cut_frame, frame_balls  # noqa: E402
 from pipeline.prelabel import PrelabelConfig, _rows  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
 

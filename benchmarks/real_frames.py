@@ -63,7 +63,7 @@ from pipeline.models import BallDetector, load_checkpoint, load_into_detector  #
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
-from pipeline.patches import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
+from pipeline.patchset import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals  # noqa: E402
 from pipeline.proposer import coverage, frame_circles, train_proposer  # noqa: E402
 from pipeline.proposer import load_config as proposer_config  # noqa: E402

@@ -20,7 +20,7 @@ SECTIONS = {
     "simulate": "pipeline.simulate:SimulateConfig",
     "extract": "pipeline.extract:ExtractConfig",
     "prelabel": "pipeline.prelabel:PrelabelConfig",
-    "patches": "pipeline.patches:PatchesConfig",
+    "patches": "pipeline.patchset:PatchesConfig",
     "refine": "pipeline.refine:RefineConfig",
     "split": "pipeline.split:SplitConfig",
     "pretext": None,  # with train: checked per task through pipeline.pretrain.load_config

@@ -40,7 +40,7 @@ def _extract(args: argparse.Namespace) -> None:
 
 
 def _prelabel(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig
+    from pipeline.patchset import PatchesConfig
     from pipeline.prelabel import PrelabelConfig, prelabel, write_report
     from pipeline.proposals import DetectConfig
 
@@ -55,10 +55,12 @@ def _prelabel(args: argparse.Namespace) -> None:
 
 
 def _patches(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig, cut_patches
+    from pipeline.patches import patches_stage
+    from pipeline.patchset import PatchesConfig
 
     config = stage_config(PatchesConfig, args.params, "patches", {"seed": args.seed})
-    print(cut_patches(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet).summary())
+    result = patches_stage(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet)
+    print(result.summary())
 
 
 def _export_labels(args: argparse.Namespace) -> None:
@@ -97,7 +99,7 @@ def _import_labels(args: argparse.Namespace) -> None:
 
 
 def _split(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig
+    from pipeline.patchset import PatchesConfig
     from pipeline.split import SplitConfig, split
 
     patches_config = stage_config(PatchesConfig, args.params, "patches")
@@ -155,7 +157,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     from pipeline import evaluate as ev
 
     if args.model:
-        from pipeline.patches import PatchesConfig
+        from pipeline.patchset import PatchesConfig
         from pipeline.refine import RefineConfig
 
         if not (args.images and args.labels):
@@ -222,7 +224,7 @@ def _detect(args: argparse.Namespace) -> None:
     from pipeline import store
     from pipeline.detect import DetectConfig, run_detect
     from pipeline.export import best_checkpoint
-    from pipeline.patches import PatchesConfig
+    from pipeline.patchset import PatchesConfig
     from pipeline.refine import RefineConfig
 
     config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals, "proposer": args.proposer,

@@ -186,7 +186,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
 
     from pipeline import annotations
     from pipeline.extract import ExtractConfig, extract
-    from pipeline.patches import cut_patches, read_patches
+    from pipeline.patchset import cut_patches, read_patches
     from pipeline.refine import import_labels
 
     if fmt is not None and annotations.detect(labels) != fmt:
@@ -201,6 +201,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
         store.write_table(tmp / "labels.parquet", imported.labels, schema.LABELS)
         origins = dict.fromkeys(imported.frames["frame_id"], "refined")
         config = dataclasses.replace(patches_config, size=ckpt.config.patch_size)
+        (tmp / "patches").mkdir()
         cut_patches(tmp / "frames", tmp / "labels.parquet", tmp / "patches", config, progress=False,
                     frame_origins=origins)
         table = read_patches(tmp / "patches")

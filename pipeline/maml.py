@@ -63,7 +63,6 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from pipeline import patches as patches_mod
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models import (
     BallDetector,
@@ -75,6 +74,7 @@ from pipeline.models import (
     split_state,
 )
 from pipeline.models.task import Task
+from pipeline.patchset import read_patches
 from pipeline.store import atomic_file, write_json
 from pipeline.training import (
     STATE_FORMAT,
@@ -621,7 +621,7 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
     if len(data) == 0:
         raise PipelineError(f"maml: no patches in {splits_dir}")
     data, source = assign_conditions(data, params.conditions, params.n_conditions, params.seed,
-                                     table if table is not None else lambda: patches_mod.read_patches(splits_dir))
+                                     table if table is not None else lambda: read_patches(splits_dir))
     known = sorted(set(data.conditions.tolist()))
     unknown = [h for h in params.holdout if h not in known]
     if unknown:
@@ -779,7 +779,7 @@ def condition_data(source: str | Path, condition: str | None = None) -> tuple[Pa
         return pool, held, condition
     if not (source / "patches.parquet").is_file():
         raise InputError(source, "neither a split folder (manifest.csv) nor a patches folder (patches.parquet)")
-    table = patches_mod.read_patches(source)
+    table = read_patches(source)
     data = PatchData.from_table(table, None, source / "patches.parquet")
     data = replace(data, splits=table["frame_id"].astype(str).to_numpy(str))  # frame ids, to hold out whole frames
     name = condition or (sorted(set(data.conditions.tolist())) + ["unknown"])[0]

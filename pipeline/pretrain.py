@@ -22,10 +22,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pipeline import patches as patches_mod
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models import FeatureExtractor, ModelConfig, save_checkpoint, split_state
 from pipeline.params import build, build_checked, load_section
+from pipeline.patchset import read_patches
 from pipeline.pretext import TASKS
 from pipeline.training import FitResult, PatchData, TrainConfig, fit, seed_everything, select_device
 
@@ -119,7 +119,7 @@ def load_splits(splits_dir: str | Path) -> PatchData:
     missing = [c for c in MANIFEST_COLUMNS if c not in manifest.columns]
     if missing:
         raise InputError(manifest_path, f"missing columns {missing}")
-    patches = patches_mod.read_patches(splits_dir)
+    patches = read_patches(splits_dir)
     split_of = dict(zip(manifest["patch_id"], manifest["split"]))
     splits = patches["patch_id"].map(split_of)
     if splits.isna().any():

@@ -21,7 +21,7 @@ from pipeline.errors import InputError
 from pipeline.models import BallProposer, ProposalTask, ProposerConfig, save_checkpoint
 from pipeline.models.checkpoint import PROPOSER
 from pipeline.params import build, load_section
-from pipeline.patches import PatchesConfig
+from pipeline.patchset import PatchesConfig
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals
 from pipeline.training import FrameData, TrainConfig, fit, seed_everything
 

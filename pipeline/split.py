@@ -16,9 +16,9 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import pandas as pd
 
-from pipeline import patches as patches_mod
 from pipeline import schema, store
 from pipeline.errors import InputError, PipelineError
+from pipeline.patchset import PatchesConfig, cut_patches, read_patches
 
 SPLITS = ("train", "val", "test")
 GROUPINGS = ("source", "sequence", "frame")
@@ -128,7 +128,7 @@ def split_patches(patches: pd.DataFrame, index: pd.DataFrame, config: SplitConfi
     return SplitResult(manifest, summary)
 
 
-def split(frames_dir: Path, labels_dir: Path, out: Path, patches_config: patches_mod.PatchesConfig,
+def split(frames_dir: Path, labels_dir: Path, out: Path, patches_config: PatchesConfig,
           config: SplitConfig, progress: bool = True) -> SplitResult:
     """Cut patches from the final labels (the frames they cover only), split them, and write
     ``out/{patches.parquet, manifest.csv, summary.json, contact_sheet.png}`` atomically."""
@@ -143,9 +143,8 @@ def split(frames_dir: Path, labels_dir: Path, out: Path, patches_config: patches
                                                         f"{frames_dir}, e.g. {stale[:3]}: labels of another store?")
     origins = dict(zip(covered["frame_id"], covered["status"].map({"reviewed": "refined", "unreviewed": "pseudo"})))
     with store.atomic_dir(out) as tmp:
-        patches_mod.cut_patches(frames_dir, labels_dir / "labels.parquet", tmp, patches_config, progress,
-                                frame_origins=origins, atomic=False)
-        result = split_patches(patches_mod.read_patches(tmp), index, config)
+        cut_patches(frames_dir, labels_dir / "labels.parquet", tmp, patches_config, progress, frame_origins=origins)
+        result = split_patches(read_patches(tmp), index, config)
         result.manifest.to_csv(tmp / "manifest.csv", index=False)
         store.write_json(tmp / "summary.json", result.summary)
     return result

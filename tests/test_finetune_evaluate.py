@@ -16,7 +16,7 @@ from pipeline.evaluate import evaluate, evaluate_images
 from pipeline.metrics import interval
 from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subsets
 from pipeline.models import ModelConfig, load_checkpoint
-from pipeline.patches import PatchesConfig
+from pipeline.patchset import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.refine import RefineConfig
 from pipeline.training import TrainConfig

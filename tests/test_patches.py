@@ -12,11 +12,11 @@ import pytest
 from pipeline import imaging, schema
 from pipeline.errors import InputError
 from pipeline.extract import ExtractConfig, extract
-from pipeline.patches import (
+from pipeline.patches import patches_stage
+from pipeline.patchset import (
     PatchesConfig,
     check_labels,
     cut_frame,
-    cut_patches,
     frame_balls,
     frame_robots,
     patch_pixels,
@@ -207,7 +207,7 @@ def test_cut_patches_end_to_end_and_deterministic(tmp_path):
     outs = []
     for run in range(2):
         out = tmp_path / f"patches{run}"
-        result = cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", out, PatchesConfig(), progress=False)
+        result = patches_stage(tmp_path / "frames", tmp_path / "labels.parquet", out, PatchesConfig(), progress=False)
         outs.append((out / "patches.parquet").read_bytes())
     assert outs[0] == outs[1]
     table = read_patches(tmp_path / "patches0")
@@ -241,7 +241,7 @@ def test_real_frames_labels_to_patches_every_positive_holds_its_ball(tmp_path):
     config = PrelabelConfig(backend="labels", labels_path=str(root / "labels"), score_threshold=0.0)
     prelabel(tmp_path / "frames", tmp_path / "labels.parquet", config, progress=False)
     config = PatchesConfig()
-    cut_patches(tmp_path / "frames", tmp_path / "labels.parquet", tmp_path / "patches", config, progress=False)
+    patches_stage(tmp_path / "frames", tmp_path / "labels.parquet", tmp_path / "patches", config, progress=False)
     patches = read_patches(tmp_path / "patches")
     positives = patches[patches["label"] == 1]
     # every labelled ball of the dataset (none smaller than 2 px), positives_per_ball windows each

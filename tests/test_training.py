@@ -12,7 +12,7 @@ import torch
 
 from pipeline.errors import PipelineError
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig
-from pipeline.patches import patch_pixels
+from pipeline.patchset import patch_pixels
 from pipeline.pretext import TASKS
 from pipeline.training import (
     PatchData,
