@@ -13,6 +13,7 @@ import yaml
 
 from pipeline.errors import ParamsError
 from pipeline.params import build, build_checked, load_section
+from pipeline.study import PretextParams
 
 # Every section of params.yaml and the config class that checks it ("module:class"), imported
 # when the whole file is checked.
@@ -65,12 +66,12 @@ def check_file(params_path: str | Path) -> list[str]:
         module, name = target.split(":")
         cls = getattr(importlib.import_module(module), name)
         problems += _problems(_build_section, cls, params_path, section)
-    pretext_problems = _problems(_build_section, pretrain.PretextParams, params_path, "pretext")
+    pretext_problems = _problems(_build_section, PretextParams, params_path, "pretext")
     tasks: list[str] = []
     if pretext_problems:
         problems += pretext_problems
     else:
-        tasks = list(build(pretrain.PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
+        tasks = list(build(PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
         for task in tasks:
             problems += [p for p in _problems(pretrain.load_config, params_path, task) if p not in problems]
     problems += _problems(maml.load_config, params_path)

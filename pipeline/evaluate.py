@@ -25,6 +25,7 @@ from pipeline.errors import InputError
 from pipeline.models import BallDetector
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
+from pipeline.study import load_splits, run_name
 from pipeline.training import PatchData
 
 REPORTED = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
@@ -86,9 +87,6 @@ def evaluate(splits_dir: Path, models_dir: Path, runs: list[tuple[str, int, floa
     """The fine-tuned models of ``runs`` (init, seed, fraction) from ``models_dir`` on the val
     and test splits of ``splits_dir``. Only these: a folder may still hold models of
     initialisations dropped from the params since."""
-    from pipeline.finetune import run_name
-    from pipeline.pretrain import load_splits
-
     data = load_splits(splits_dir)
     meta = pq.read_table(Path(splits_dir) / "patches.parquet", columns=["patch_id", "kind"]).to_pandas()
     kind_of = dict(zip(meta["patch_id"], meta["kind"]))

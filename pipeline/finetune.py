@@ -26,7 +26,7 @@ from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_st
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
 from pipeline.params import build, load_section
-from pipeline.pretrain import PretextParams, load_splits
+from pipeline.study import PretextParams, load_splits, run_name
 from pipeline.training import PatchData, TrainConfig, fit, seed_everything, select_device
 
 RANDOM = "random"
@@ -62,11 +62,6 @@ class FinetuneConfig:
         if not self.ball_weight > 0:
             problems.append(f"ball_weight: must be > 0, got {self.ball_weight}")
         return problems
-
-
-def run_name(init: str, seed: int, fraction: float) -> str:
-    """``<init>-<seed>-<fraction>``: the file stem of one fine-tuned model and its curves."""
-    return f"{init}-{seed}-{fraction:g}"
 
 
 def load_config(params_path: str | Path) -> tuple[FinetuneConfig, TrainConfig, ModelConfig]:

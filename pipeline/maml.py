@@ -76,6 +76,7 @@ from pipeline.models import (
 from pipeline.models.task import Task
 from pipeline.patchset import read_patches
 from pipeline.store import atomic_file, write_json
+from pipeline.study import load_splits
 from pipeline.training import (
     STATE_FORMAT,
     STATE_VERSION,
@@ -611,8 +612,6 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
 
     The meta-training state (default ``<checkpoint stem>.state.pt``) is deleted after a
     successful run unless ``keep_state``. ``data`` / ``table`` skip reading ``splits_dir``."""
-    from pipeline.pretrain import load_splits
-
     started = time.perf_counter()
     params.checked()
     out_checkpoint = Path(out_checkpoint)
@@ -761,8 +760,6 @@ def condition_data(source: str | Path, condition: str | None = None) -> tuple[Pa
     empty), so whole logs separate shots from evaluation. Any other patches folder: all patches
     are the condition; evaluation on the patches of frames other than the shots' (the caller
     removes those) - returned here as the same pool twice."""
-    from pipeline.pretrain import load_splits
-
     source = Path(source)
     if (source / "manifest.csv").is_file():
         data = load_splits(source)

@@ -15,48 +15,20 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
 
-from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.errors import ParamsError, PipelineError
 from pipeline.models import FeatureExtractor, ModelConfig, save_checkpoint, split_state
 from pipeline.params import build, build_checked, load_section
-from pipeline.patchset import read_patches
 from pipeline.pretext import TASKS
+from pipeline.study import PretextParams, load_splits
 from pipeline.training import FitResult, PatchData, TrainConfig, fit, seed_everything, select_device
 
 log = logging.getLogger(__name__)
-
-MANIFEST_COLUMNS = ("patch_id", "split")
-
-
-@dataclass
-class PretextParams:
-    """``pretext`` section of params.yaml."""
-
-    tasks: list[str] = field(default_factory=lambda: ["colorization", "edge", "triplet"])
-    model: dict = field(default_factory=dict)  # ModelConfig overrides shared by all tasks, e.g. {norm: group}
-    colorization: dict = field(default_factory=dict)  # task keyword arguments (+ optional train: overrides)
-    edge: dict = field(default_factory=dict)
-    triplet: dict = field(default_factory=lambda: {"embedding_dim": 64, "margin": 0.2})
-
-    def validate(self) -> list[str]:
-        problems = [f"tasks: unknown task {t!r} (known: {sorted(TASKS)})" for t in self.tasks if t not in TASKS]
-        known = {f.name for f in fields(ModelConfig)}
-        problems += [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
-        return problems
-
-    def model_config(self) -> ModelConfig:
-        """The detector's config from ``model`` (pretext tasks and fine-tuning share it)."""
-        try:
-            return ModelConfig(**self.model)
-        except (TypeError, ValueError) as e:
-            raise ParamsError(f"pretext.model: {e}") from None
-
 
 @dataclass
 class PretrainConfig:
@@ -104,28 +76,6 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
     if problems:
         raise ParamsError(problems)
     return config
-
-
-def load_splits(splits_dir: str | Path) -> PatchData:
-    """All patches of a split folder with their split (train / val / test) from its manifest."""
-    splits_dir = Path(splits_dir)
-    manifest_path = splits_dir / "manifest.csv"
-    if not manifest_path.is_file():
-        raise InputError(manifest_path, "no manifest; point --splits at the split stage's output folder")
-    try:
-        manifest = pd.read_csv(manifest_path, dtype={"patch_id": str, "split": str})
-    except (ValueError, pd.errors.ParserError) as e:
-        raise InputError(manifest_path, f"not a readable CSV ({e})") from None
-    missing = [c for c in MANIFEST_COLUMNS if c not in manifest.columns]
-    if missing:
-        raise InputError(manifest_path, f"missing columns {missing}")
-    patches = read_patches(splits_dir)
-    split_of = dict(zip(manifest["patch_id"], manifest["split"]))
-    splits = patches["patch_id"].map(split_of)
-    if splits.isna().any():
-        unknown = patches.loc[splits.isna(), "patch_id"].head(3).tolist()
-        raise InputError(manifest_path, f"{int(splits.isna().sum())} patches have no split (e.g. {unknown})")
-    return PatchData.from_table(patches, splits.to_numpy(), splits_dir / "patches.parquet")
 
 
 @dataclass

@@ -13,7 +13,8 @@ from synthetic import synthetic_splits
 from pipeline.errors import InputError, ParamsError
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector
 from pipeline.pretext import TASKS
-from pipeline.pretrain import PretrainConfig, load_config, load_splits, pretrain
+from pipeline.pretrain import PretrainConfig, load_config, pretrain
+from pipeline.study import load_splits
 from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=2)
