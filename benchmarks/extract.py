@@ -128,7 +128,7 @@ def run_extract(log: Path, out: Path) -> tuple[float, int, dict]:
     """``extract`` in a fresh process: wall time and that process's peak RSS (MB)."""
     code = (
         "import json; from pathlib import Path;"
-        "from pipeline.extract import extract, ExtractConfig;"
+        "from pipeline.extract import extract; from pipeline.frames import ExtractConfig;"
         f"r = extract([Path({str(log)!r})], Path({str(out)!r}), ExtractConfig(every_nth={EVERY_NTH}), progress=False);"
         f"print(json.dumps({{'frames': r.frames, 'rss_mb': {PEAK_RSS_MB}}}))"
     )

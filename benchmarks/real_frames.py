@@ -57,7 +57,8 @@ from torch import nn  # noqa: E402
 
 from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
-from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes, iter_frames  # noqa: E402
+from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes  # noqa: E402
+from pipeline.frames import iter_frames  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402

@@ -19,7 +19,7 @@ from pipeline.study import PretextParams
 # when the whole file is checked.
 SECTIONS = {
     "simulate": "pipeline.simulate:SimulateConfig",
-    "extract": "pipeline.extract:ExtractConfig",
+    "extract": "pipeline.frames:ExtractConfig",
     "prelabel": "pipeline.prelabel:PrelabelConfig",
     "patches": "pipeline.patchset:PatchesConfig",
     "refine": "pipeline.refine:RefineConfig",

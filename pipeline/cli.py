@@ -26,7 +26,8 @@ def _simulate(args: argparse.Namespace) -> None:
 
 
 def _extract(args: argparse.Namespace) -> None:
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     config = stage_config(ExtractConfig, args.params, "extract", {"every_nth": args.every_nth, "codec": args.codec,
                                                                  "workers": args.workers})

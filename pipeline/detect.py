@@ -6,7 +6,7 @@ Per frame the candidates (``pipeline.proposals``) go through ``pipeline.inferenc
 ``schema.DETECTIONS``; overlays, a video and the per-frame outcomes are written beside them.
 
 Frames come from anything ``extract`` reads (logs, videos, image folders: the same readers and
-frame ids, nothing written) or from a frames store folder. :func:`frame_ap` scores detections
+frame ids, nothing written; ``pipeline.frames.iter_frames``) or from a frames store folder. :func:`frame_ap` scores detections
 against a labels table with the same COCO code as the patch metrics (``metrics.coco_ap`` with
 circle IoU, one image per frame). Unlike patch F1 it does not depend on how negatives were
 sampled, so it is the headline number for users.
@@ -24,61 +24,13 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline import logs, metrics, schema, store
+from pipeline import metrics, schema, store
 from pipeline.errors import InputError
-from pipeline.imaging import FrameError
+from pipeline.frames import Frame, iter_frames
 from pipeline.inference import TorchScorer, detect_frame, load_scorer
 from pipeline.proposals import DetectConfig, make_generator
 
-__all__ = ["DetectConfig", "DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "iter_frames",
-           "run_detect", "FrameTruth"]
-
-Frame = tuple[dict, np.ndarray]
-
-
-# ------------------------------------------------------------------------------ frames in
-def iter_frames(inputs: Iterable[str | Path], every_nth: int = 1, frame_ids: Iterable[str] | None = None,
-                problems: list[str] | None = None) -> Iterator[Frame]:
-    """(meta, rgb) of every frame of ``inputs``: frames store folders, or logs / videos / image
-    folders read as ``extract`` reads them (same frame ids, same every-Nth rule), without
-    writing a store. ``frame_ids``: only these (a store reads only them). Corrupt frames are
-    skipped, one line each appended to ``problems``."""
-    from pipeline.extract import EveryNth, discover
-    from pipeline.logs.base import ReadReport
-
-    wanted = None if frame_ids is None else set(frame_ids)
-    stores, others = [], []
-    for raw in inputs:
-        path = Path(raw)
-        (stores if (path / store.INDEX_FILE).is_file() else others).append(path)
-    for path in stores:
-        frames = store.FramesStore(path)
-        ids = None if wanted is None else [f for f in frames.index["frame_id"] if f in wanted]
-        yield from frames.frames(ids)
-    for source in discover(others) if others else []:
-        report = ReadReport()
-        info, images = source.reader.open(source.path, report)
-        select = EveryNth(every_nth)
-        try:
-            for number, image in enumerate(images):
-                if info.every_nth_applies and not select.keep(image.camera):
-                    continue
-                fid = schema.frame_id(source.name, image.camera, number, image.key)
-                if wanted is not None and fid not in wanted:
-                    continue
-                try:
-                    rgb = logs.decode(image.encoding, image.fetch(), image.width, image.height, image.step)
-                except FrameError as exc:
-                    if problems is not None:
-                        problems.append(f"{source.path}: frame {number}: {exc}")
-                    continue
-                yield ({"frame_id": fid, "source": schema.safe_name(source.name), "camera": image.camera,
-                        "frame_number": number, "timestamp_ns": image.timestamp_ns, "width": rgb.shape[1],
-                        "height": rgb.shape[0], "condition": info.condition, "original_name": image.name}, rgb)
-        finally:
-            getattr(images, "close", lambda: None)()
-        if problems is not None:
-            problems.extend(f"{source.path}: {p}" for p in [*report.problems, *report.skipped])
+__all__ = ["DetectConfig", "DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "run_detect", "FrameTruth"]
 
 
 @dataclass

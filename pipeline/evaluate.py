@@ -183,7 +183,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
     import tempfile
 
     from pipeline import annotations
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.frames import ExtractConfig, write_store
     from pipeline.patchset import cut_patches, read_patches
     from pipeline.refine import import_labels
 
@@ -194,7 +194,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
     load_into_detector(detector, ckpt)
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         tmp = Path(tmp)
-        extract([Path(images)], tmp / "frames", ExtractConfig(), progress=False)
+        write_store([Path(images)], tmp / "frames", ExtractConfig(), progress=False)
         imported = import_labels(tmp / "frames", pd.DataFrame(columns=schema.LABELS.names), Path(labels), refine_config)
         store.write_table(tmp / "labels.parquet", imported.labels, schema.LABELS)
         origins = dict.fromkeys(imported.frames["frame_id"], "refined")

@@ -18,7 +18,6 @@ from pipeline.detect import (
     detect_frames,
     frame_ap,
     frame_outcomes,
-    iter_frames,
     run_detect,
 )
 from pipeline.inference import (
@@ -32,6 +31,7 @@ from pipeline.inference import (
     score_windows,
 )
 from pipeline.errors import InputError
+from pipeline.frames import iter_frames
 from pipeline.metrics import circle_iou
 from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
 from pipeline.models.task import DetectionTask
@@ -381,7 +381,8 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
 
     assert json.loads((tmp_path / "metrics.json").read_text())["full_frame"]["balls"] == 3
     # The same frames from a frames store, selected by frame id, give the same detections.
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
     again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(proposals="classical"),
@@ -495,7 +496,8 @@ def test_prelabel_backend_detector_labels_the_balls_a_trained_model_finds(traine
     """Model in the loop: `prelabel --backend detector --weights MODEL` over a frames store gives
     ball rows at the balls, with their circles, named by the weights' hash."""
     from pipeline.cli import main
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     extractor, heads = split_state(trained)
     save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,

@@ -12,7 +12,8 @@ import pytest
 
 from pipeline import imaging, schema
 from pipeline.errors import InputError, ParamsError
-from pipeline.extract import EveryNth, ExtractConfig, extract
+from pipeline.extract import extract
+from pipeline.frames import EveryNth, ExtractConfig
 from pipeline.logs import bhuman as bh
 from pipeline.params import build
 from pipeline.store import FramesStore

@@ -11,7 +11,8 @@ import pytest
 
 from pipeline import imaging, schema
 from pipeline.errors import InputError
-from pipeline.extract import ExtractConfig, extract
+from pipeline.extract import extract
+from pipeline.frames import ExtractConfig
 from pipeline.patches import patches_stage
 from pipeline.patchset import (
     PatchesConfig,

@@ -10,7 +10,8 @@ import pytest
 
 from pipeline import imaging, schema
 from pipeline.errors import InputError, ParamsError
-from pipeline.extract import ExtractConfig, extract
+from pipeline.extract import extract
+from pipeline.frames import ExtractConfig
 from pipeline.params import build
 from pipeline.prelabel import PrelabelConfig, ball_quality, prelabel, write_report
 from pipeline.store import FramesStore, read_table

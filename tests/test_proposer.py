@@ -15,7 +15,8 @@ import yaml
 
 from pipeline import imaging, metrics, schema
 from pipeline.errors import InputError, ParamsError
-from pipeline.extract import ExtractConfig, extract
+from pipeline.extract import extract
+from pipeline.frames import ExtractConfig
 from pipeline.models import load_proposer
 from pipeline.proposer import ProposerParams, load_config, proposer_stage
 from pipeline.store import FramesStore, write_table

@@ -13,7 +13,8 @@ import pytest
 
 from pipeline import imaging, schema
 from pipeline.errors import InputError, ParamsError
-from pipeline.extract import ExtractConfig, extract
+from pipeline.extract import extract
+from pipeline.frames import ExtractConfig
 from pipeline.params import build
 from pipeline.refine import RefineConfig, export_labels, import_labels, truth_as_labels
 from pipeline.store import FramesStore

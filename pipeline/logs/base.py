@@ -2,7 +2,7 @@
 
 A reader only walks the file structure: it yields one :class:`LogImage` per camera image,
 cheap to create, whose pixels are fetched and decoded only if the frame is kept. That is what
-lets extraction touch one frame in twenty (the every-Nth rule lives in ``pipeline.extract``).
+lets extraction touch one frame in twenty (the every-Nth rule lives in ``pipeline.frames``).
 """
 
 from __future__ import annotations

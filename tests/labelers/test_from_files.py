@@ -63,7 +63,8 @@ def test_bad_coco_names_the_annotation(tmp_path):
 
 @pytest.mark.skipif(not (SHARED / "data").is_dir(), reason="../shared/data (real fixture files) is not here")
 def test_real_roboeireann_labels_match_their_frames(tmp_path):
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
     from pipeline.store import FramesStore
 
     root = SHARED / "data" / "spl-roboeireann"
