@@ -60,6 +60,7 @@ from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes  # noqa: E402
 from pipeline.frames import iter_frames  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
+from pipeline.labels import RefineConfig  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
@@ -70,7 +71,6 @@ from pipeline.proposer import coverage, frame_circles, train_proposer  # noqa: E
 from pipeline.proposer import load_config as proposer_config  # noqa: E402
 from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
-from pipeline.refine import RefineConfig  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
 from pipeline.training import FrameData, PatchData  # noqa: E402
 

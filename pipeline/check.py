@@ -22,7 +22,7 @@ SECTIONS = {
     "extract": "pipeline.frames:ExtractConfig",
     "prelabel": "pipeline.prelabel:PrelabelConfig",
     "patches": "pipeline.patchset:PatchesConfig",
-    "refine": "pipeline.refine:RefineConfig",
+    "refine": "pipeline.labels:RefineConfig",
     "split": "pipeline.split:SplitConfig",
     "pretext": None,  # with train: checked per task through pipeline.pretrain.load_config
     "train": None,

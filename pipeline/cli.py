@@ -80,7 +80,8 @@ def _export_labels(args: argparse.Namespace) -> None:
 
 def _import_labels(args: argparse.Namespace) -> None:
     from pipeline import schema, store
-    from pipeline.refine import RefineConfig, import_labels, write_report
+    from pipeline.labels import RefineConfig, import_labels
+    from pipeline.refine import write_report
 
     config = stage_config(RefineConfig, args.params, "refine", {"refined": args.refined})
     pseudo = store.read_table(args.pseudo, schema.LABELS)
@@ -159,7 +160,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     if args.model:
         from pipeline.patchset import PatchesConfig
-        from pipeline.refine import RefineConfig
+        from pipeline.labels import RefineConfig
 
         if not (args.images and args.labels):
             raise PipelineError("evaluate --model needs --images and --labels")
@@ -225,8 +226,8 @@ def _detect(args: argparse.Namespace) -> None:
     from pipeline import store
     from pipeline.detect import DetectConfig, run_detect
     from pipeline.export import best_checkpoint
+    from pipeline.labels import RefineConfig
     from pipeline.patchset import PatchesConfig
-    from pipeline.refine import RefineConfig
 
     config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals, "proposer": args.proposer,
                           "score_threshold": args.score_threshold, "every_nth": args.every_nth})

@@ -6,10 +6,10 @@ Per frame the candidates (``pipeline.proposals``) go through ``pipeline.inferenc
 ``schema.DETECTIONS``; overlays, a video and the per-frame outcomes are written beside them.
 
 Frames come from anything ``extract`` reads (logs, videos, image folders: the same readers and
-frame ids, nothing written; ``pipeline.frames.iter_frames``) or from a frames store folder. :func:`frame_ap` scores detections
-against a labels table with the same COCO code as the patch metrics (``metrics.coco_ap`` with
-circle IoU, one image per frame). Unlike patch F1 it does not depend on how negatives were
-sampled, so it is the headline number for users.
+frame ids, nothing written: ``pipeline.frames.iter_frames``) or from a frames store folder.
+:func:`frame_ap` scores detections against a labels table with the same COCO code as the patch
+metrics (``metrics.coco_ap`` with circle IoU, one image per frame). Unlike patch F1 it does not
+depend on how negatives were sampled, so it is the headline number for users.
 """
 
 from __future__ import annotations
@@ -24,10 +24,11 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline import metrics, schema, store
+from pipeline import annotations, metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.frames import Frame, iter_frames
 from pipeline.inference import TorchScorer, detect_frame, load_scorer
+from pipeline.labels import RefineConfig, export_rows, frame_finder
 from pipeline.proposals import DetectConfig, make_generator
 
 __all__ = ["DetectConfig", "DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "run_detect", "FrameTruth"]
@@ -107,14 +108,13 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
 # ------------------------------------------------------------------------------ evaluation
 class FrameTruth:
     """The labelled balls of the frames detected on, from a LABELS Parquet table (by frame id) or
-    from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``refine`` imports, the
-    same class map), whose images are matched to frames as they are read by the longest
-    unambiguous tail of the frame's path, as ``import-labels`` matches them. With an export only
-    the matched frames count in the AP: a frame without an annotation entry is unknown, not empty."""
+    from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``import-labels``
+    imports, the same class map), whose images are matched to frames as they are read by the
+    longest unambiguous tail of the frame's path, as ``import-labels`` matches them
+    (``pipeline.labels``). With an export only the matched frames count in the AP: a frame
+    without an annotation entry is unknown, not empty."""
 
     def __init__(self, path: str | Path, refine_config=None):
-        from pipeline.refine import RefineConfig
-
         self.path = Path(path)
         self.config = refine_config or RefineConfig()
         self.images = None  # an export's images; None for a LABELS table
@@ -124,9 +124,6 @@ class FrameTruth:
             return
         if not self.path.exists():
             raise InputError(self.path, "no such labels file or annotation export")
-        from pipeline import annotations
-        from pipeline.refine import frame_finder
-
         self.images = annotations.read(self.path, dict(enumerate(self.config.yolo_names)))
         if not self.images:
             raise InputError(self.path, "the annotation export holds no images")
@@ -137,8 +134,6 @@ class FrameTruth:
 
     def follow(self, frames: Iterable[Frame]) -> Iterator[Frame]:
         """Pass the frames through, matching each to its annotation entry (exports only)."""
-        from pipeline.refine import export_rows
-
         for meta, rgb in frames:
             if self.images is not None and meta["frame_id"] not in self._ids:
                 name = meta.get("original_name") or meta["frame_id"]

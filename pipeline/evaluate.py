@@ -185,7 +185,7 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
     from pipeline import annotations
     from pipeline.frames import ExtractConfig, write_store
     from pipeline.patchset import cut_patches, read_patches
-    from pipeline.refine import import_labels
+    from pipeline.labels import import_labels
 
     if fmt is not None and annotations.detect(labels) != fmt:
         raise InputError(labels, f"holds {annotations.detect(labels)} annotations, not {fmt}")

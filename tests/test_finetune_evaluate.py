@@ -18,7 +18,7 @@ from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subse
 from pipeline.models import ModelConfig, load_checkpoint
 from pipeline.patchset import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
-from pipeline.refine import RefineConfig
+from pipeline.labels import RefineConfig
 from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=3)

@@ -15,8 +15,9 @@ from pipeline import imaging, schema
 from pipeline.errors import InputError, ParamsError
 from pipeline.extract import extract
 from pipeline.frames import ExtractConfig
+from pipeline.labels import RefineConfig, import_labels
 from pipeline.params import build
-from pipeline.refine import RefineConfig, export_labels, import_labels, truth_as_labels
+from pipeline.refine import export_labels, truth_as_labels
 from pipeline.store import FramesStore
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
