@@ -207,4 +207,4 @@ def evaluate_images(model: Path, images: Path, labels: Path, patches_config, ref
     scores, _ = patch_metrics(detector, data, table["kind"].to_numpy(), checkpoint_task(ckpt.extra))
     kinds = table["kind"].to_numpy()
     return store.finite({"model": str(model), "images": str(images), "labels": str(labels),
-                    "frames": int(len(imported.frames)), "protocol": _protocol(data, kinds), **scores})
+                         "frames": int(len(imported.frames)), "protocol": _protocol(data, kinds), **scores})

@@ -36,8 +36,8 @@ import torch
 from torch import nn
 
 from pipeline import store
-from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.errors import InputError
+from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.inference import ort_session
 from pipeline.models import BallDetector, BallProposer, load_checkpoint, load_into_detector, load_proposer
 

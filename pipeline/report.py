@@ -26,7 +26,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from pipeline import metrics, schema, store
-from pipeline.detect import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
+from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 
 # The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
 # tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.

@@ -401,7 +401,8 @@ def test_labels_from_an_annotation_export_match_frames_by_file_name(trained, tmp
     # A YOLO export of two of three images (the third is unlabelled: unknown, so not scored),
     # matched to the image folder's frames by file name as import-labels matches them.
     from pipeline.annotations import Box, ImageAnnotations, write
-    from pipeline.detect import FrameTruth, read_detect_metrics
+    from pipeline.detect import FrameTruth
+    from pipeline.fullframe import read_detect_metrics
 
     folder = tmp_path / "images"
     folder.mkdir()
