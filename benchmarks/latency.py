@@ -38,11 +38,11 @@ import cv2  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 
-from pipeline.detect import DetectConfig, detect_frames  # noqa: E402
+from pipeline.detect import detect_frames  # noqa: E402
 from pipeline.inference import OnnxScorer  # noqa: E402
 from pipeline.export import load_detector, onnx_bytes  # noqa: E402
 from pipeline.models import BallDetector, BallProposer, ModelConfig, load_proposer  # noqa: E402
-from pipeline.proposals import LearnedProposals, make_generator  # noqa: E402
+from pipeline.proposals import DetectConfig, LearnedProposals, make_generator  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
 
 TARGET_MS = 0.2

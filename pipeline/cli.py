@@ -224,10 +224,11 @@ def _report(args: argparse.Namespace) -> None:
 
 def _detect(args: argparse.Namespace) -> None:
     from pipeline import store
-    from pipeline.detect import DetectConfig, run_detect
+    from pipeline.detect import run_detect
     from pipeline.export import best_checkpoint
     from pipeline.labels import RefineConfig
     from pipeline.patchset import PatchesConfig
+    from pipeline.proposals import DetectConfig
 
     config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals, "proposer": args.proposer,
                           "score_threshold": args.score_threshold, "every_nth": args.every_nth})

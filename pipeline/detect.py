@@ -31,7 +31,7 @@ from pipeline.inference import TorchScorer, detect_frame, load_scorer
 from pipeline.labels import RefineConfig, export_rows, frame_finder
 from pipeline.proposals import DetectConfig, make_generator
 
-__all__ = ["DetectConfig", "DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "run_detect", "FrameTruth"]
+__all__ = ["DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "run_detect", "FrameTruth"]
 
 
 @dataclass

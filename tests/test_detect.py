@@ -14,7 +14,6 @@ import torch
 
 from pipeline import schema, store
 from pipeline.detect import (
-    DetectConfig,
     detect_frames,
     frame_ap,
     frame_outcomes,
@@ -36,7 +35,7 @@ from pipeline.metrics import circle_iou
 from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
-from pipeline.proposals import ClassicalProposals, SlidingProposals, make_generator
+from pipeline.proposals import ClassicalProposals, DetectConfig, SlidingProposals, make_generator
 from pipeline.windows import ball_window, crop
 
 BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
