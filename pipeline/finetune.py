@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
-from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
+from pipeline.models import BallDetector, ModelConfig, split_state
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
 from pipeline.params import build, load_section

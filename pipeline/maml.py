@@ -63,6 +63,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models import (
     BallDetector,
@@ -70,7 +71,6 @@ from pipeline.models import (
     ModelConfig,
     load_checkpoint,
     load_into_detector,
-    save_checkpoint,
     split_state,
 )
 from pipeline.models.task import Task

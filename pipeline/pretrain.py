@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import ParamsError, PipelineError
-from pipeline.models import FeatureExtractor, ModelConfig, save_checkpoint, split_state
+from pipeline.models import FeatureExtractor, ModelConfig, split_state
 from pipeline.params import build, build_checked, load_section
 from pipeline.pretext import TASKS
 from pipeline.study import PretextParams, load_splits

@@ -17,8 +17,9 @@ import numpy as np
 import pandas as pd
 
 from pipeline import metrics, schema, store
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
-from pipeline.models import BallProposer, ProposalTask, ProposerConfig, save_checkpoint
+from pipeline.models import BallProposer, ProposalTask, ProposerConfig
 from pipeline.models.checkpoint import PROPOSER
 from pipeline.params import build, load_section
 from pipeline.patchset import PatchesConfig

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from pipeline import schema, store
+from pipeline.checkpoints import save_checkpoint
 from pipeline.detect import (
     detect_frames,
     frame_ap,
@@ -32,7 +33,7 @@ from pipeline.inference import (
 from pipeline.errors import InputError
 from pipeline.frames import iter_frames
 from pipeline.metrics import circle_iou
-from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
+from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
 from pipeline.proposals import ClassicalProposals, DetectConfig, SlidingProposals, make_generator

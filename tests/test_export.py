@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
 from pipeline.export import ExportConfig, best_checkpoint, export, load_detector, parity
 from pipeline.inference import ort_session
-from pipeline.models import BallDetector, ModelConfig, save_checkpoint, split_state
+from pipeline.models import BallDetector, ModelConfig, split_state
 from pipeline.windows import crop, hard_candidates
 
 onnx = pytest.importorskip("onnx")

@@ -6,8 +6,8 @@ from pipeline.models.checkpoint import (
     TransferReport,
     load_checkpoint,
     load_into_detector,
+    checkpoint_dict,
     load_proposer,
-    save_checkpoint,
     split_state,
 )
 from pipeline.models.detector import (
@@ -25,5 +25,5 @@ from pipeline.models.task import DetectionTask, Task
 __all__ = [
     "BallDetector", "BallProposer", "Checkpoint", "ClassificationHead", "DetectionTask", "FeatureExtractor", "ModelConfig",
     "ProposalTask", "ProposerConfig", "RegressionHead", "SeparableConv", "Task", "TransferReport", "augment", "count_parameters", "flip_xyr",
-    "load_checkpoint", "load_into_detector", "load_proposer", "save_checkpoint", "split_state",
+    "checkpoint_dict", "load_checkpoint", "load_into_detector", "load_proposer", "split_state",
 ]

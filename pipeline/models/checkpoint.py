@@ -25,7 +25,6 @@ from torch import nn
 from pipeline.errors import InputError
 from pipeline.models.detector import BallDetector, ModelConfig
 from pipeline.models.proposer import BallProposer, ProposerConfig
-from pipeline.store import atomic_file
 
 FORMAT = "ssl-ball-checkpoint"
 VERSION = 1
@@ -58,15 +57,15 @@ def split_state(module: nn.Module) -> tuple[StateDict, StateDict]:
     return extractor, heads
 
 
-def save_checkpoint(path: str | Path, *, kind: str, extractor_state: StateDict,
-                    heads_state: StateDict | None = None, config: ModelConfig | ProposerConfig,
-                    metrics: dict | None = None, extra: dict | None = None) -> None:
-    """Write a checkpoint atomically: a crash leaves the old file or none, never half a file.
+def checkpoint_dict(*, kind: str, extractor_state: StateDict, heads_state: StateDict | None = None,
+                    config: ModelConfig | ProposerConfig, metrics: dict | None = None,
+                    extra: dict | None = None) -> dict:
+    """The checkpoint as the dict ``torch.save`` writes (``pipeline.checkpoints`` writes the file).
 
     ``extra`` must hold JSON types only: anything else would make ``weights_only`` loading fail.
     """
     json.dumps(extra or {})  # TypeError now rather than an unreadable checkpoint later
-    data = {
+    return {
         "format": FORMAT,
         "version": VERSION,
         "kind": kind,
@@ -76,8 +75,6 @@ def save_checkpoint(path: str | Path, *, kind: str, extractor_state: StateDict,
         "metrics": {k: float(v) for k, v in (metrics or {}).items()},
         "extra": dict(extra or {}),
     }
-    with atomic_file(path) as f:
-        torch.save(data, f)
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:

@@ -11,7 +11,7 @@ fine-tuning are a ``Task``.
 
 Targets are computed from the (augmented) batch, so augmentation never desynchronises them.
 Saving: ``extractor_state, heads_state = split_state(model)``, then
-``save_checkpoint(path, kind=task.name, extractor_state=..., heads_state=..., config=config, ...)``.
+``pipeline.checkpoints.save_checkpoint(path, kind=task.name, extractor_state=..., heads_state=..., config=config, ...)``.
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
 from pipeline.models import (
     BallDetector,
@@ -12,7 +13,6 @@ from pipeline.models import (
     ModelConfig,
     load_checkpoint,
     load_into_detector,
-    save_checkpoint,
     split_state,
 )
 from pipeline.pretext import TASKS
