@@ -5,14 +5,16 @@ stages:
     cmd: python -m pipeline check-params --out reports/params/check.json
     deps:
       - pipeline/check.py
+      - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/maml.py
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/params.py
-      - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/pretext
       - pipeline/pretrain.py
@@ -20,7 +22,9 @@ stages:
       - pipeline/proposer.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/study.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - simulate
       - extract
@@ -62,10 +66,11 @@ stages:
       - reports/params/check.json
       - ${extract.input}
       - pipeline/extract.py
-      - pipeline/logs
+      - pipeline/frames.py
       - pipeline/imaging.py
-      - pipeline/store.py
+      - pipeline/logs
       - pipeline/schema.py
+      - pipeline/store.py
     params:
       - extract
     outs:
@@ -84,12 +89,13 @@ stages:
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/prelabel.py
       - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/windows.py
     params:
       - prelabel
       - detect
@@ -110,8 +116,10 @@ stages:
       - data/labels/pseudo.parquet
       - pipeline/imaging.py
       - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/windows.py
     params:
       - patches
     outs:
@@ -127,6 +135,7 @@ stages:
       - pipeline/annotations
       - pipeline/imaging.py
       - pipeline/labelers
+      - pipeline/labels.py
       - pipeline/metrics.py
       - pipeline/refine.py
       - pipeline/schema.py
@@ -146,6 +155,7 @@ stages:
       - pipeline/imaging.py
       - pipeline/labelers/base.py
       - pipeline/labelers/from_files.py
+      - pipeline/labels.py
       - pipeline/metrics.py
       - pipeline/refine.py
       - pipeline/schema.py
@@ -167,10 +177,11 @@ stages:
       - data/frames
       - data/labels/refined
       - pipeline/imaging.py
-      - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/schema.py
       - pipeline/split.py
       - pipeline/store.py
+      - pipeline/windows.py
     params:
       - patches
       - split
@@ -190,15 +201,18 @@ stages:
       deps:
         - reports/params/check.json
         - data/splits
+        - pipeline/checkpoints.py
         - pipeline/imaging.py
         - pipeline/models
-        - pipeline/patches.py
+        - pipeline/patchset.py
         - pipeline/plots.py
         - pipeline/pretext
         - pipeline/pretrain.py
         - pipeline/schema.py
         - pipeline/store.py
+        - pipeline/study.py
         - pipeline/training.py
+        - pipeline/windows.py
       params:
         - train
         - pretext.model
@@ -225,16 +239,18 @@ stages:
     deps:
       - reports/params/check.json
       - data/splits
+      - pipeline/checkpoints.py
       - pipeline/imaging.py
       - pipeline/maml.py
       - pipeline/models
-      - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/pretext
-      - pipeline/pretrain.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/study.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - maml
     outs:
@@ -261,16 +277,17 @@ stages:
       - reports/params/check.json
       - data/splits
       - models/pretext
+      - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/imaging.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
+      - pipeline/patchset.py
       - pipeline/pretext
-      - pipeline/pretrain.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/study.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - train
       - pretext.model
@@ -296,22 +313,23 @@ stages:
       - data/splits
       - models/finetuned
       - pipeline/annotations
+      - pipeline/checkpoints.py
       - pipeline/evaluate.py
-      - pipeline/extract.py
       - pipeline/finetune.py
+      - pipeline/frames.py
       - pipeline/imaging.py
       - pipeline/labelers
+      - pipeline/labels.py
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
+      - pipeline/patchset.py
       - pipeline/pretext
-      - pipeline/pretrain.py
-      - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/study.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - finetune.inits
       - finetune.seeds
@@ -331,16 +349,17 @@ stages:
       - metrics/results.json
       - data/splits
       - models/pretext
+      - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/imaging.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
+      - pipeline/patchset.py
       - pipeline/pretext
-      - pipeline/pretrain.py
       - pipeline/schema.py
       - pipeline/store.py
+      - pipeline/study.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - train
       - pretext.model
@@ -375,27 +394,13 @@ stages:
       - reports/refine/audit.json
       - reports/prelabel/quality.json
       - reports/split/summary.json
-      - pipeline/annotations
-      - pipeline/detect.py
-      - pipeline/evaluate.py
-      - pipeline/extract.py
-      - pipeline/finetune.py
+      - pipeline/fullframe.py
       - pipeline/imaging.py
-      - pipeline/inference.py
-      - pipeline/labelers
-      - pipeline/logs
       - pipeline/metrics.py
-      - pipeline/models
-      - pipeline/patches.py
       - pipeline/plots.py
-      - pipeline/pretext
-      - pipeline/pretrain.py
-      - pipeline/proposals.py
-      - pipeline/refine.py
       - pipeline/report.py
       - pipeline/schema.py
       - pipeline/store.py
-      - pipeline/training.py
     outs:
       - metrics/results.md:
           cache: false
@@ -418,16 +423,19 @@ stages:
       - data/frames
       - data/labels/refined
       - data/splits
+      - pipeline/checkpoints.py
       - pipeline/imaging.py
+      - pipeline/inference.py
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
+      - pipeline/patchset.py
       - pipeline/proposals.py
       - pipeline/proposer.py
       - pipeline/schema.py
       - pipeline/store.py
       - pipeline/training.py
+      - pipeline/windows.py
     params:
       - train
       - proposer
@@ -462,25 +470,21 @@ stages:
       - data/labels/refined
       - pipeline/annotations
       - pipeline/detect.py
-      - pipeline/evaluate.py
       - pipeline/export.py
-      - pipeline/extract.py
-      - pipeline/finetune.py
+      - pipeline/frames.py
+      - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
       - pipeline/labelers
+      - pipeline/labels.py
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
-      - pipeline/pretext
-      - pipeline/pretrain.py
+      - pipeline/patchset.py
       - pipeline/proposals.py
-      - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
-      - pipeline/training.py
+      - pipeline/windows.py
     params:
       - detect
       - patches.ball_share
@@ -502,25 +506,21 @@ stages:
       - models/finetuned
       - pipeline/annotations
       - pipeline/detect.py
-      - pipeline/evaluate.py
       - pipeline/export.py
-      - pipeline/extract.py
-      - pipeline/finetune.py
+      - pipeline/frames.py
+      - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
       - pipeline/labelers
+      - pipeline/labels.py
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
-      - pipeline/pretext
-      - pipeline/pretrain.py
+      - pipeline/patchset.py
       - pipeline/proposals.py
-      - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
-      - pipeline/training.py
+      - pipeline/windows.py
     params:
       - detect
       - patches.ball_share
@@ -546,27 +546,17 @@ stages:
       - models/final
       - reports/detect/metrics.json
       - reports/detect/real.json
-      - pipeline/annotations
-      - pipeline/detect.py
-      - pipeline/evaluate.py
       - pipeline/export.py
-      - pipeline/extract.py
-      - pipeline/finetune.py
+      - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
       - pipeline/labelers
-      - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
-      - pipeline/patches.py
-      - pipeline/plots.py
-      - pipeline/pretext
-      - pipeline/pretrain.py
       - pipeline/proposals.py
-      - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
-      - pipeline/training.py
+      - pipeline/windows.py
     params:
       - export
     outs:
