@@ -1,7 +1,8 @@
 """The whole params file checked before any stage works (stage ``check-params``).
 
-It sits above the stages: it imports each stage's config to check that stage's section as the
-stage itself will, while no stage (and not ``pipeline.params``) imports it.
+It sits above the stages: it imports the config class of every section (a stage's, or that of
+the library module that reads the section) to check it as its reader will, while no stage and
+no library module (not ``pipeline.params`` either) imports it.
 """
 
 from __future__ import annotations

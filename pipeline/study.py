@@ -1,7 +1,7 @@
 """What the study's training and evaluation stages share about their data and runs: the split
 stage's folder as patches in memory (:func:`load_splits`), the ``pretext`` section (the pretext
-tasks and the detector config that pretraining, MAML's default and fine-tuning all build), and
-the name of one fine-tuned run, by which finetune writes a model and evaluate finds it.
+tasks and the detector config that pretraining and fine-tuning both build), and the name of one
+fine-tuned run, by which finetune writes a model and evaluate finds it.
 """
 
 from __future__ import annotations
