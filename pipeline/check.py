@@ -1,7 +1,8 @@
 """The whole params file checked before any stage works (stage ``check-params``).
 
-It sits above the stages: it imports each stage's config to check that stage's section as the
-stage itself will, while no stage (and not ``pipeline.params``) imports it.
+It sits above the stages: it imports the config class of every section (a stage's, or that of
+the library module that reads the section) to check it as its reader will, while no stage and
+no library module (not ``pipeline.params`` either) imports it.
 """
 
 from __future__ import annotations
@@ -13,15 +14,16 @@ import yaml
 
 from pipeline.errors import ParamsError
 from pipeline.params import build, build_checked, load_section
+from pipeline.study import PretextParams
 
 # Every section of params.yaml and the config class that checks it ("module:class"), imported
 # when the whole file is checked.
 SECTIONS = {
     "simulate": "pipeline.simulate:SimulateConfig",
-    "extract": "pipeline.extract:ExtractConfig",
+    "extract": "pipeline.frames:ExtractConfig",
     "prelabel": "pipeline.prelabel:PrelabelConfig",
-    "patches": "pipeline.patches:PatchesConfig",
-    "refine": "pipeline.refine:RefineConfig",
+    "patches": "pipeline.patchset:PatchesConfig",
+    "refine": "pipeline.labels:RefineConfig",
     "split": "pipeline.split:SplitConfig",
     "pretext": None,  # with train: checked per task through pipeline.pretrain.load_config
     "train": None,
@@ -65,12 +67,12 @@ def check_file(params_path: str | Path) -> list[str]:
         module, name = target.split(":")
         cls = getattr(importlib.import_module(module), name)
         problems += _problems(_build_section, cls, params_path, section)
-    pretext_problems = _problems(_build_section, pretrain.PretextParams, params_path, "pretext")
+    pretext_problems = _problems(_build_section, PretextParams, params_path, "pretext")
     tasks: list[str] = []
     if pretext_problems:
         problems += pretext_problems
     else:
-        tasks = list(build(pretrain.PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
+        tasks = list(build(PretextParams, load_section(params_path, "pretext"), "pretext").tasks)
         for task in tasks:
             problems += [p for p in _problems(pretrain.load_config, params_path, task) if p not in problems]
     problems += _problems(maml.load_config, params_path)

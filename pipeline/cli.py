@@ -26,7 +26,8 @@ def _simulate(args: argparse.Namespace) -> None:
 
 
 def _extract(args: argparse.Namespace) -> None:
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     config = stage_config(ExtractConfig, args.params, "extract", {"every_nth": args.every_nth, "codec": args.codec,
                                                                  "workers": args.workers})
@@ -40,7 +41,7 @@ def _extract(args: argparse.Namespace) -> None:
 
 
 def _prelabel(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig
+    from pipeline.patchset import PatchesConfig
     from pipeline.prelabel import PrelabelConfig, prelabel, write_report
     from pipeline.proposals import DetectConfig
 
@@ -55,10 +56,12 @@ def _prelabel(args: argparse.Namespace) -> None:
 
 
 def _patches(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig, cut_patches
+    from pipeline.patches import patches_stage
+    from pipeline.patchset import PatchesConfig
 
     config = stage_config(PatchesConfig, args.params, "patches", {"seed": args.seed})
-    print(cut_patches(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet).summary())
+    result = patches_stage(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet)
+    print(result.summary())
 
 
 def _export_labels(args: argparse.Namespace) -> None:
@@ -77,7 +80,8 @@ def _export_labels(args: argparse.Namespace) -> None:
 
 def _import_labels(args: argparse.Namespace) -> None:
     from pipeline import schema, store
-    from pipeline.refine import RefineConfig, import_labels, write_report
+    from pipeline.labels import RefineConfig, import_labels
+    from pipeline.refine import write_report
 
     config = stage_config(RefineConfig, args.params, "refine", {"refined": args.refined})
     pseudo = store.read_table(args.pseudo, schema.LABELS)
@@ -97,7 +101,7 @@ def _import_labels(args: argparse.Namespace) -> None:
 
 
 def _split(args: argparse.Namespace) -> None:
-    from pipeline.patches import PatchesConfig
+    from pipeline.patchset import PatchesConfig
     from pipeline.split import SplitConfig, split
 
     patches_config = stage_config(PatchesConfig, args.params, "patches")
@@ -155,8 +159,8 @@ def _evaluate(args: argparse.Namespace) -> None:
     from pipeline import evaluate as ev
 
     if args.model:
-        from pipeline.patches import PatchesConfig
-        from pipeline.refine import RefineConfig
+        from pipeline.patchset import PatchesConfig
+        from pipeline.labels import RefineConfig
 
         if not (args.images and args.labels):
             raise PipelineError("evaluate --model needs --images and --labels")
@@ -220,10 +224,11 @@ def _report(args: argparse.Namespace) -> None:
 
 def _detect(args: argparse.Namespace) -> None:
     from pipeline import store
-    from pipeline.detect import DetectConfig, run_detect
+    from pipeline.detect import run_detect
     from pipeline.export import best_checkpoint
-    from pipeline.patches import PatchesConfig
-    from pipeline.refine import RefineConfig
+    from pipeline.labels import RefineConfig
+    from pipeline.patchset import PatchesConfig
+    from pipeline.proposals import DetectConfig
 
     config = stage_config(DetectConfig, args.params, "detect", {"proposals": args.proposals, "proposer": args.proposer,
                           "score_threshold": args.score_threshold, "every_nth": args.every_nth})

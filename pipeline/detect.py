@@ -6,10 +6,10 @@ Per frame the candidates (``pipeline.proposals``) go through ``pipeline.inferenc
 ``schema.DETECTIONS``; overlays, a video and the per-frame outcomes are written beside them.
 
 Frames come from anything ``extract`` reads (logs, videos, image folders: the same readers and
-frame ids, nothing written) or from a frames store folder. :func:`frame_ap` scores detections
-against a labels table with the same COCO code as the patch metrics (``metrics.coco_ap`` with
-circle IoU, one image per frame). Unlike patch F1 it does not depend on how negatives were
-sampled, so it is the headline number for users.
+frame ids, nothing written: ``pipeline.frames.iter_frames``) or from a frames store folder.
+:func:`frame_ap` scores detections against a labels table with the same COCO code as the patch
+metrics (``metrics.coco_ap`` with circle IoU, one image per frame). Unlike patch F1 it does not
+depend on how negatives were sampled, so it is the headline number for users.
 """
 
 from __future__ import annotations
@@ -24,61 +24,14 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline import logs, metrics, schema, store
+from pipeline import annotations, metrics, schema, store
 from pipeline.errors import InputError
-from pipeline.imaging import FrameError
+from pipeline.frames import Frame, iter_frames
 from pipeline.inference import TorchScorer, detect_frame, load_scorer
+from pipeline.labels import RefineConfig, export_rows, frame_finder
 from pipeline.proposals import DetectConfig, make_generator
 
-__all__ = ["DetectConfig", "DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "iter_frames",
-           "run_detect", "FrameTruth"]
-
-Frame = tuple[dict, np.ndarray]
-
-
-# ------------------------------------------------------------------------------ frames in
-def iter_frames(inputs: Iterable[str | Path], every_nth: int = 1, frame_ids: Iterable[str] | None = None,
-                problems: list[str] | None = None) -> Iterator[Frame]:
-    """(meta, rgb) of every frame of ``inputs``: frames store folders, or logs / videos / image
-    folders read as ``extract`` reads them (same frame ids, same every-Nth rule), without
-    writing a store. ``frame_ids``: only these (a store reads only them). Corrupt frames are
-    skipped, one line each appended to ``problems``."""
-    from pipeline.extract import EveryNth, discover
-    from pipeline.logs.base import ReadReport
-
-    wanted = None if frame_ids is None else set(frame_ids)
-    stores, others = [], []
-    for raw in inputs:
-        path = Path(raw)
-        (stores if (path / store.INDEX_FILE).is_file() else others).append(path)
-    for path in stores:
-        frames = store.FramesStore(path)
-        ids = None if wanted is None else [f for f in frames.index["frame_id"] if f in wanted]
-        yield from frames.frames(ids)
-    for source in discover(others) if others else []:
-        report = ReadReport()
-        info, images = source.reader.open(source.path, report)
-        select = EveryNth(every_nth)
-        try:
-            for number, image in enumerate(images):
-                if info.every_nth_applies and not select.keep(image.camera):
-                    continue
-                fid = schema.frame_id(source.name, image.camera, number, image.key)
-                if wanted is not None and fid not in wanted:
-                    continue
-                try:
-                    rgb = logs.decode(image.encoding, image.fetch(), image.width, image.height, image.step)
-                except FrameError as exc:
-                    if problems is not None:
-                        problems.append(f"{source.path}: frame {number}: {exc}")
-                    continue
-                yield ({"frame_id": fid, "source": schema.safe_name(source.name), "camera": image.camera,
-                        "frame_number": number, "timestamp_ns": image.timestamp_ns, "width": rgb.shape[1],
-                        "height": rgb.shape[0], "condition": info.condition, "original_name": image.name}, rgb)
-        finally:
-            getattr(images, "close", lambda: None)()
-        if problems is not None:
-            problems.extend(f"{source.path}: {p}" for p in [*report.problems, *report.skipped])
+__all__ = ["DetectResult", "detect_frames", "frame_ap", "frame_outcomes", "run_detect", "FrameTruth"]
 
 
 @dataclass
@@ -155,14 +108,13 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
 # ------------------------------------------------------------------------------ evaluation
 class FrameTruth:
     """The labelled balls of the frames detected on, from a LABELS Parquet table (by frame id) or
-    from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``refine`` imports, the
-    same class map), whose images are matched to frames as they are read by the longest
-    unambiguous tail of the frame's path, as ``import-labels`` matches them. With an export only
-    the matched frames count in the AP: a frame without an annotation entry is unknown, not empty."""
+    from an annotation export (CVAT, COCO, YOLO, Label Studio: whatever ``import-labels``
+    imports, the same class map), whose images are matched to frames as they are read by the
+    longest unambiguous tail of the frame's path, as ``import-labels`` matches them
+    (``pipeline.labels``). With an export only the matched frames count in the AP: a frame
+    without an annotation entry is unknown, not empty."""
 
     def __init__(self, path: str | Path, refine_config=None):
-        from pipeline.refine import RefineConfig
-
         self.path = Path(path)
         self.config = refine_config or RefineConfig()
         self.images = None  # an export's images; None for a LABELS table
@@ -172,9 +124,6 @@ class FrameTruth:
             return
         if not self.path.exists():
             raise InputError(self.path, "no such labels file or annotation export")
-        from pipeline import annotations
-        from pipeline.refine import frame_finder
-
         self.images = annotations.read(self.path, dict(enumerate(self.config.yolo_names)))
         if not self.images:
             raise InputError(self.path, "the annotation export holds no images")
@@ -185,8 +134,6 @@ class FrameTruth:
 
     def follow(self, frames: Iterable[Frame]) -> Iterator[Frame]:
         """Pass the frames through, matching each to its annotation entry (exports only)."""
-        from pipeline.refine import export_rows
-
         for meta, rgb in frames:
             if self.images is not None and meta["frame_id"] not in self._ids:
                 name = meta.get("original_name") or meta["frame_id"]
@@ -405,58 +352,9 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
                    "config": dict(config.__dict__), "problems": problems[:100]}
         if result.metrics is not None:
             summary = {"full_frame": result.metrics, **summary}
-        store.write_json(tmp / "summary.json", _finite(summary))
+        store.write_json(tmp / "summary.json", store.finite(summary))
     if metrics_path is not None and result.metrics is not None:
-        store.write_json(metrics_path, _finite({"name": name, "model": str(model), "full_frame": result.metrics,
-                                                "generator": result.generator, "frames": len(result.frames),
-                                                "candidates_per_frame": summary["candidates_per_frame"]}))
+        store.write_json(metrics_path, store.finite({
+            "name": name, "model": str(model), "full_frame": result.metrics, "generator": result.generator,
+            "frames": len(result.frames), "candidates_per_frame": summary["candidates_per_frame"]}))
     return result
-
-
-def read_detect_metrics(paths: Iterable[str | Path]) -> list[dict]:
-    """The ``--metrics`` files of detect runs (missing files left out), for the report and the
-    model card: each ``{"name", "full_frame": frame_ap's dict, ...}`` or ``{"name", "skipped"}``."""
-    import json
-
-    out = []
-    for path in paths:
-        path = Path(path)
-        if not path.is_file():
-            continue
-        try:
-            entry = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"not a detect metrics JSON file ({exc})") from None
-        if not isinstance(entry, dict) or not ("full_frame" in entry or "skipped" in entry):
-            raise InputError(path, "not a detect metrics file (no full_frame or skipped entry)")
-        out.append({"name": entry.get("name") or path.stem, **entry})
-    return out
-
-
-FULL_FRAME_HEADER = ["frames", "labelled frames", "balls", "AP@0.5", "AP@0.75", "mAP@0.70:0.95", "proposals",
-                     "candidates / frame"]
-
-
-def full_frame_rows(entries: list[dict]) -> list[list[str]]:
-    """One row per detect run (name first, then :data:`FULL_FRAME_HEADER`), for tables."""
-    rows = []
-    for e in entries:
-        if "full_frame" not in e:
-            rows.append([e["name"], e.get("skipped", "not run"), *[""] * (len(FULL_FRAME_HEADER) - 1)])
-            continue
-        m = e["full_frame"]
-        cands = e.get("candidates_per_frame") or {}
-        rows.append([e["name"], str(m.get("frames_processed", e.get("frames", "?"))), str(m.get("frames", "?")),
-                     str(m.get("balls", "?")), _fmt3(m.get("ap50")), _fmt3(m.get("ap75")), _fmt3(m.get("map_70_95")),
-                     str(e.get("generator", "?")), f"{cands.get('mean', float('nan')):.1f}"])
-    return rows
-
-
-def _fmt3(v) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
-
-
-def _finite(value):
-    from pipeline.evaluate import _finite as finite
-
-    return finite(value)

@@ -4,7 +4,7 @@ What stage ``detect``, the detector pre-labeller and the benchmarks share; it re
 the model and writes nothing.
 
 Per frame: candidate windows (``pipeline.proposals``) -> each cut to S x S exactly as the patches
-stage cuts training patches (``patches._crop``) -> the model in batches -> per window a ball
+stage cuts training patches (``windows.crop``) -> the model in batches -> per window a ball
 probability and a circle, mapped back to frame pixels (cx = window_x + x * side, ...) -> score
 threshold -> greedy NMS on circle IoU -> re-centred views (:func:`detect_frame`).
 """
@@ -17,8 +17,8 @@ import numpy as np
 
 from pipeline import metrics
 from pipeline.errors import InputError
-from pipeline.patches import _crop, ball_window
 from pipeline.proposals import MIN_SIDE, DetectConfig
+from pipeline.windows import ball_window, crop
 
 
 # ------------------------------------------------------------------------------ the model
@@ -44,17 +44,7 @@ class OnnxScorer:
     """The exported model (``pipeline.export``) in ONNX Runtime, same call as :class:`TorchScorer`."""
 
     def __init__(self, path: str | Path, threads: int = 0):
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
-            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        self.session = ort_session(path, threads)
         shape = self.session.get_inputs()[0].shape
         self.patch_size = int(shape[2])
 
@@ -62,6 +52,28 @@ class OnnxScorer:
         x = np.ascontiguousarray(patches.transpose(0, 3, 1, 2), np.float32)
         prob, xyr = self.session.run(["ball_prob", "xyr"], {"patch": x})
         return prob, xyr
+
+
+def ort_session(model: str | Path | bytes, threads: int = 0):
+    """An ONNX Runtime CPU session of an exported model (a file, or its bytes before they are
+    written), every graph optimisation on. ``threads``: intra-op threads with one inter-op
+    thread (1 as on the robot); 0 leaves ONNX Runtime's defaults. One place, so the scorer, the
+    learned proposals and export's parity check run a model alike."""
+    where = "the ONNX model in memory" if isinstance(model, bytes) else model
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise InputError(where, f"onnxruntime is not installed ({e}); pip install onnxruntime") from None
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(model if isinstance(model, bytes) else str(model), options,
+                                    providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
+        raise InputError(where, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
 
 
 def load_scorer(model: str | Path):
@@ -89,7 +101,7 @@ def crop_windows(rgb: np.ndarray, windows: np.ndarray, size: int) -> np.ndarray:
     """uint8 patches (K, size, size, 3) of the windows (K, 3: x0, y0, side), cut as patches does."""
     out = np.empty((len(windows), size, size, 3), np.uint8)
     for i, (x0, y0, side) in enumerate(np.asarray(windows, np.float64).tolist()):
-        out[i] = _crop(rgb, x0, y0, side, size)
+        out[i] = crop(rgb, x0, y0, side, size)
     return out
 
 

@@ -63,7 +63,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from pipeline import patches as patches_mod
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.models import (
     BallDetector,
@@ -71,11 +71,12 @@ from pipeline.models import (
     ModelConfig,
     load_checkpoint,
     load_into_detector,
-    save_checkpoint,
     split_state,
 )
 from pipeline.models.task import Task
+from pipeline.patchset import read_patches
 from pipeline.store import atomic_file, write_json
+from pipeline.study import load_splits
 from pipeline.training import (
     STATE_FORMAT,
     STATE_VERSION,
@@ -611,8 +612,6 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
 
     The meta-training state (default ``<checkpoint stem>.state.pt``) is deleted after a
     successful run unless ``keep_state``. ``data`` / ``table`` skip reading ``splits_dir``."""
-    from pipeline.pretrain import load_splits
-
     started = time.perf_counter()
     params.checked()
     out_checkpoint = Path(out_checkpoint)
@@ -621,7 +620,7 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
     if len(data) == 0:
         raise PipelineError(f"maml: no patches in {splits_dir}")
     data, source = assign_conditions(data, params.conditions, params.n_conditions, params.seed,
-                                     table if table is not None else lambda: patches_mod.read_patches(splits_dir))
+                                     table if table is not None else lambda: read_patches(splits_dir))
     known = sorted(set(data.conditions.tolist()))
     unknown = [h for h in params.holdout if h not in known]
     if unknown:
@@ -761,8 +760,6 @@ def condition_data(source: str | Path, condition: str | None = None) -> tuple[Pa
     empty), so whole logs separate shots from evaluation. Any other patches folder: all patches
     are the condition; evaluation on the patches of frames other than the shots' (the caller
     removes those) - returned here as the same pool twice."""
-    from pipeline.pretrain import load_splits
-
     source = Path(source)
     if (source / "manifest.csv").is_file():
         data = load_splits(source)
@@ -779,7 +776,7 @@ def condition_data(source: str | Path, condition: str | None = None) -> tuple[Pa
         return pool, held, condition
     if not (source / "patches.parquet").is_file():
         raise InputError(source, "neither a split folder (manifest.csv) nor a patches folder (patches.parquet)")
-    table = patches_mod.read_patches(source)
+    table = read_patches(source)
     data = PatchData.from_table(table, None, source / "patches.parquet")
     data = replace(data, splits=table["frame_id"].astype(str).to_numpy(str))  # frame ids, to hold out whole frames
     name = condition or (sorted(set(data.conditions.tolist())) + ["unknown"])[0]

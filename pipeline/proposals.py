@@ -15,7 +15,7 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
   (``pipeline.labelers.classical``): the frame's field segmentation, its ball candidates
   (inscribed circles of non-field blobs with dark patches inside), each refined and scored at
   full resolution (``ClassicalLabeller.ball_evidence``); ranked (1) scored circles, best first,
-  (2) scale-normalised LoG blobs (``patches.hard_candidates``, dark or white spots) on the
+  (2) scale-normalised LoG blobs (``windows.hard_candidates``, dark or white spots) on the
   field, (3) the circles the labeller's hard rules reject. Each blob of radius r gives windows
   of side ``2 r / ball_share x m`` for every m in ``classical_scales`` (multi-scale: the radius
   is an estimate), placed exactly as the patches stage places a positive around a ball.
@@ -37,7 +37,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
-from pipeline.patches import ball_window, hard_candidates
+from pipeline.windows import ball_window, hard_candidates
 
 GENERATORS = ("learned", "classical", "sliding")
 MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
@@ -174,15 +174,9 @@ class LearnedProposals:
             self._map = self._torch_map
 
     def _onnx_session(self, path: Path) -> None:
-        import onnxruntime as ort
+        from pipeline.inference import ort_session
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # noqa: BLE001 - ORT raises its own zoo of types
-            raise InputError(path, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        self.session = ort_session(path, threads=1)
         shape = self.session.get_inputs()[0].shape
         if self.session.get_inputs()[0].name != "frame" or not all(isinstance(d, int) for d in shape[2:]):
             raise InputError(path, "not an exported proposer (input 'frame' [N, 3, H, W]; export writes "

@@ -17,11 +17,12 @@ import numpy as np
 import pandas as pd
 
 from pipeline import metrics, schema, store
+from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
-from pipeline.models import BallProposer, ProposalTask, ProposerConfig, save_checkpoint
+from pipeline.models import BallProposer, ProposalTask, ProposerConfig
 from pipeline.models.checkpoint import PROPOSER
 from pipeline.params import build, load_section
-from pipeline.patches import PatchesConfig
+from pipeline.patchset import PatchesConfig
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals
 from pipeline.training import FrameData, TrainConfig, fit, seed_everything
 
@@ -64,16 +65,6 @@ def frame_circles(labels: pd.DataFrame) -> dict[str, np.ndarray]:
     """Per frame id its labelled balls (K, 3: cx, cy, r in frame pixels)."""
     circles = metrics.label_circles(labels)
     return {str(k): g[["cx", "cy", "r"]].to_numpy(np.float64) for k, g in circles.groupby("frame_id", sort=False)}
-
-
-def frame_splits(manifest: str | Path) -> pd.Series:
-    """Split of every frame of a split stage's ``manifest.csv`` (frame id -> train / val / test)."""
-    manifest = Path(manifest)
-    try:
-        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
-    except (OSError, ValueError) as exc:
-        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
-    return table.drop_duplicates("frame_id").set_index("frame_id")["split"].sort_index()
 
 
 def train_proposer(data: FrameData, splits: np.ndarray, params: ProposerParams, train_config: TrainConfig,
@@ -122,7 +113,7 @@ def proposer_stage(frames_dir: Path, labels_path: Path, manifest: Path, out: Pat
     patches = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     labels = store.read_table(labels_path, schema.LABELS)
     circles = frame_circles(labels)
-    splits = frame_splits(manifest)
+    splits = store.frame_splits(manifest)
     frames = store.FramesStore(frames_dir)
     known = set(frames.index["frame_id"])
     missing = sorted(set(splits.index) - known)

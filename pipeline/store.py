@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import errno
 import json
+import math
 import os
 import re
 import shutil
@@ -229,6 +230,17 @@ def write_json(path: str | Path, data) -> None:
         f.write("\n")
 
 
+def finite(value):
+    """JSON without NaN (not valid JSON; DVC's metrics reader refuses it): NaN -> null."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def write_table(path: str | Path, rows: list[dict] | pd.DataFrame, table_schema: pa.Schema) -> None:
     """A whole table in one Parquet file, checked against its schema, atomically."""
     df = rows if isinstance(rows, pd.DataFrame) else pd.DataFrame(rows, columns=table_schema.names)
@@ -352,13 +364,24 @@ class FramesStore:
         return next(self.frames([frame_id]))[1]
 
 
+def _manifest_frames(manifest: Path) -> pd.DataFrame:
+    """The frame_id and split columns of a split stage's ``manifest.csv`` (one row per patch)."""
+    try:
+        return pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
+    except (OSError, ValueError) as exc:
+        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+
+
+def frame_splits(manifest: str | Path) -> pd.Series:
+    """Split of every frame of a split stage's ``manifest.csv`` (frame id -> train / val / test)."""
+    table = _manifest_frames(Path(manifest))
+    return table.drop_duplicates("frame_id").set_index("frame_id")["split"].sort_index()
+
+
 def split_frame_ids(manifest: str | Path, split: str) -> set[str]:
     """Frame ids of one split of a split stage's ``manifest.csv`` (its patches' frames)."""
     manifest = Path(manifest)
-    try:
-        table = pd.read_csv(manifest, usecols=["frame_id", "split"], dtype=str)
-    except (OSError, ValueError) as exc:
-        raise InputError(manifest, f"not a split manifest with frame_id and split columns ({exc})") from None
+    table = _manifest_frames(manifest)
     ids = set(table.loc[table["split"] == split, "frame_id"])
     if not ids:
         raise InputError(manifest, f"no frames in split {split!r} (splits: {sorted(set(table['split']))})")

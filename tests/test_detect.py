@@ -13,12 +13,11 @@ import pytest
 import torch
 
 from pipeline import schema, store
+from pipeline.checkpoints import save_checkpoint
 from pipeline.detect import (
-    DetectConfig,
     detect_frames,
     frame_ap,
     frame_outcomes,
-    iter_frames,
     run_detect,
 )
 from pipeline.inference import (
@@ -32,12 +31,13 @@ from pipeline.inference import (
     score_windows,
 )
 from pipeline.errors import InputError
+from pipeline.frames import iter_frames
 from pipeline.metrics import circle_iou
-from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, save_checkpoint, split_state
+from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
-from pipeline.patches import _crop
-from pipeline.proposals import ClassicalProposals, SlidingProposals, ball_window, make_generator
+from pipeline.proposals import ClassicalProposals, DetectConfig, SlidingProposals, make_generator
+from pipeline.windows import ball_window, crop
 
 BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
 
@@ -210,7 +210,7 @@ def test_windows_are_placed_and_cut_as_the_patches_stage_does():
     windows = np.array([[10.5, 20.25, 40.0], [-5.0, 200.0, 64.0], [100.0, 100.0, 16.0]])
     patches = crop_windows(rgb, windows, 32)
     for p, (x, y, s) in zip(patches, windows):
-        assert np.array_equal(p, _crop(rgb, x, y, s, 32))
+        assert np.array_equal(p, crop(rgb, x, y, s, 32))
 
 
 def test_detections_map_window_coordinates_back_to_the_frame():
@@ -400,7 +400,8 @@ def test_run_detect_on_an_image_folder_writes_tables_overlays_and_video(trained,
 
     assert json.loads((tmp_path / "metrics.json").read_text())["full_frame"]["balls"] == 3
     # The same frames from a frames store, selected by frame id, give the same detections.
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
     again = run_detect(tmp_path / "model.pt", [tmp_path / "frames"], tmp_path / "out2", DetectConfig(proposals="classical"),
@@ -419,7 +420,8 @@ def test_labels_from_an_annotation_export_match_frames_by_file_name(trained, tmp
     # A YOLO export of two of three images (the third is unlabelled: unknown, so not scored),
     # matched to the image folder's frames by file name as import-labels matches them.
     from pipeline.annotations import Box, ImageAnnotations, write
-    from pipeline.detect import FrameTruth, read_detect_metrics
+    from pipeline.detect import FrameTruth
+    from pipeline.fullframe import read_detect_metrics
 
     folder = tmp_path / "images"
     folder.mkdir()
@@ -514,7 +516,8 @@ def test_prelabel_backend_detector_labels_the_balls_a_trained_model_finds(traine
     """Model in the loop: `prelabel --backend detector --weights MODEL` over a frames store gives
     ball rows at the balls, with their circles, named by the weights' hash."""
     from pipeline.cli import main
-    from pipeline.extract import ExtractConfig, extract
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
 
     extractor, heads = split_state(trained)
     save_checkpoint(tmp_path / "model.pt", kind="detector", extractor_state=extractor, heads_state=heads,

@@ -12,12 +12,13 @@ from synthetic import synthetic_splits
 
 from pipeline import imaging
 from pipeline.errors import InputError
-from pipeline.evaluate import evaluate, evaluate_images, interval
+from pipeline.evaluate import evaluate, evaluate_images
+from pipeline.metrics import interval
 from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subsets
 from pipeline.models import ModelConfig, load_checkpoint
-from pipeline.patches import PatchesConfig
+from pipeline.patchset import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
-from pipeline.refine import RefineConfig
+from pipeline.labels import RefineConfig
 from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=3)
