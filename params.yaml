@@ -134,7 +134,6 @@ proposer:                # the network that proposes ball candidates on whole fr
   input_size: [320, 240] # (width, height) every frame is resized to: a quarter of the upper camera
   splits: [train]        # frames it learns from (every labelled ball); validated on val
   zoom: [0.3, 1.5]       # augmentation: zoom range; below 1 makes far balls of near ones
-  stride: 8              # input px per cell of its map: 8, or 4 (the 1/4 features added back) for far balls
   reg_weight: 1.0        # L1 of centre offset and log radius against the focal loss
   train: {steps: 800, batch_size: 16, lr: 0.003, early_stopping: 0, keep: last, fused_kernels: false}
 

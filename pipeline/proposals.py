@@ -204,8 +204,7 @@ class LearnedProposals:
 
         height, width = rgb.shape[:2]
         small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), self.input_size, interpolation=cv2.INTER_AREA)
-        maps = self._map(small)
-        circles, prob = peaks(maps, self.peaks, stride=self.input_size[1] // maps.shape[2])
+        circles, prob = peaks(self._map(small), self.peaks)
         sx, sy = width / self.input_size[0], height / self.input_size[1]
         out = circles[0].double().numpy() * np.array([sx, sy, (sx + sy) / 2])
         return out, prob[0].double().numpy()

@@ -36,14 +36,13 @@ class ProposerParams:
     input_size: list[int] = field(default_factory=lambda: [320, 240])  # (width, height) frames are resized to
     splits: list[str] = field(default_factory=lambda: ["train"])  # the frames it learns from
     zoom: list[float] = field(default_factory=lambda: [0.3, 1.5])  # augmentation: zoom range (below 1: far balls)
-    stride: int = 8  # input pixels per cell of the output map: 8, or 4 for far balls
     reg_weight: float = 1.0  # L1 of centre offset and log radius against the focal loss
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
         problems = []
         try:
-            ProposerConfig(input_size=tuple(self.input_size), stride=self.stride)
+            ProposerConfig(input_size=tuple(self.input_size))
         except (TypeError, ValueError) as exc:
             problems.append(str(exc).removeprefix("invalid proposer config: "))
         if not self.splits or not set(self.splits) <= set(SPLITS):
@@ -75,8 +74,8 @@ def train_proposer(data: FrameData, splits: np.ndarray, params: ProposerParams, 
         if len(part) == 0 or not part.labels_np.any():
             raise InputError(out, f"the proposer's {name} frames ({len(part)}) hold no labelled ball")
     seed_everything(train_config.seed)
-    proposer = BallProposer(ProposerConfig(input_size=tuple(params.input_size), stride=params.stride))
-    task = ProposalTask(params.reg_weight, *params.zoom, stride=params.stride)
+    proposer = BallProposer(ProposerConfig(input_size=tuple(params.input_size)))
+    task = ProposalTask(params.reg_weight, *params.zoom)
     state_path = Path(out).parent / f".{Path(out).name}.state.pt"
     result = fit(task, proposer, train, val, train_config, state_path=state_path, metrics_csv=curves,
                  resume=resume, progress=progress)

@@ -5,10 +5,8 @@ instead of every place a ball could be.
 A frame resized to ``input_size`` (320x240 by default, a quarter of the NAO's upper camera)
 goes through a depthwise-separable backbone down to 1/16 of the input, whose coarse features
 are added back onto the 1/8 grid (one lateral 1x1 conv, nearest upsampling): the fine grid
-resolves far balls, the coarse one sees a near ball whole. With ``stride`` 4 the 1/4 features
-are added back the same way and the map is on the 1/4 grid: a far ball (radius 4-8 px in a
-640x480 frame) is 1-2 px in the input, a fraction of a 1/8 cell. Every cell of the output grid
-predicts four numbers, CenterNet-style:
+resolves far balls, the coarse one sees a near ball whole. Every cell of the 1/8 grid predicts
+four numbers, CenterNet-style:
 
     0: logit that a ball's centre lies in the cell
     1, 2: the centre's offset inside the cell (x, y, in cells, 0..1)
@@ -34,7 +32,7 @@ from torch import nn
 
 from pipeline.models.task import Task
 
-STRIDE = 8  # input pixels per cell of the output grid, unless the config says 4
+STRIDE = 8  # input pixels per cell of the output grid
 
 
 @dataclass(frozen=True)
@@ -43,7 +41,6 @@ class ProposerConfig:
 
     input_size: tuple[int, int] = (320, 240)  # (width, height) every frame is resized to; multiples of 16
     channels: tuple[int, int, int, int] = (16, 24, 32, 48)  # at 1/2, 1/4, 1/8, 1/16 of the input
-    stride: int = STRIDE  # input pixels per cell of the output map: 8 or 4
     mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
     std: tuple[float, float, float] = (58.395, 57.12, 57.375)
 
@@ -56,8 +53,6 @@ class ProposerConfig:
         problems = []
         if len(self.input_size) != 2 or min(self.input_size) < 32 or any(s % 16 for s in self.input_size):
             problems.append(f"input_size: (width, height), multiples of 16 and >= 32, got {self.input_size}")
-        if self.stride not in (4, 8):
-            problems.append(f"stride: 4 or 8, got {self.stride}")
         if len(self.channels) != 4 or min(self.channels) < 1:
             problems.append(f"channels: four positive numbers, got {self.channels}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
@@ -83,8 +78,7 @@ def _separable(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Se
 
 
 class BallProposer(nn.Module):
-    """Raw RGB frames [N, 3, H, W] (``config.input_size``) -> map [N, 4, H/s, W/s], s the config's
-    stride (see the module)."""
+    """Raw RGB frames [N, 3, H, W] (``config.input_size``) -> map [N, 4, H/8, W/8] (see the module)."""
 
     def __init__(self, config: ProposerConfig | None = None):
         super().__init__()
@@ -102,25 +96,16 @@ class BallProposer(nn.Module):
         self.register_buffer("shift", -torch.tensor(config.mean).view(1, 3, 1, 1) * self.scale, persistent=False)
         with torch.no_grad():  # start from "no ball anywhere" (CenterNet's prior): a stable focal loss
             self.head[-1].bias[0].fill_(-4.6)
-        self.lateral4 = nn.Conv2d(c4, c8, 1) if config.stride == 4 else None
-        if self.lateral4 is not None:  # zero: the 1/4 map starts as the 1/8 one upsampled, prior kept
-            nn.init.zeros_(self.lateral4.weight)
-            nn.init.zeros_(self.lateral4.bias)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = torch.addcmul(self.shift, frames.float(), self.scale)
-        quarter = self.down4(self.stem(x))
-        fine = self.down8(quarter)
+        fine = self.down8(self.down4(self.stem(x)))
         coarse = self.lateral(self.down16(fine))
-        fine = fine + F.interpolate(coarse, size=fine.shape[-2:], mode="nearest")
-        if self.lateral4 is not None:
-            fine = self.lateral4(quarter) + F.interpolate(fine, size=quarter.shape[-2:], mode="nearest")
-        return self.head(fine)
+        return self.head(fine + F.interpolate(coarse, size=fine.shape[-2:], mode="nearest"))
 
 
-def heatmap_targets(balls: torch.Tensor, grid: tuple[int, int], near: float = 0.5,
-                    stride: int = STRIDE) -> dict[str, torch.Tensor]:
-    """Targets on a (rows, cols) grid of ``stride`` px cells for balls [N, M, 3] (cx, cy, r in input pixels; NaN rows
+def heatmap_targets(balls: torch.Tensor, grid: tuple[int, int], near: float = 0.5) -> dict[str, torch.Tensor]:
+    """Targets on a (rows, cols) grid for balls [N, M, 3] (cx, cy, r in input pixels; NaN rows
     are padding): ``heat`` [N, rows, cols], a Gaussian of sd max(r/3, half a cell) around each
     centre and 1 at its cell (``centre``, bool); ``reg`` [N, 3, rows, cols], the centre's offset
     from the cell (x, y, in cells) and log r of the ball whose Gaussian is highest there, trained
@@ -131,12 +116,12 @@ def heatmap_targets(balls: torch.Tensor, grid: tuple[int, int], near: float = 0.
     device = balls.device
     valid = torch.isfinite(balls).all(-1)
     b = torch.nan_to_num(balls)
-    gx = (b[..., 0] / stride).floor().long()
-    gy = (b[..., 1] / stride).floor().long()
+    gx = (b[..., 0] / STRIDE).floor().long()
+    gy = (b[..., 1] / STRIDE).floor().long()
     valid &= (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)  # centre outside the frame: no target
-    ys = (torch.arange(rows, device=device, dtype=torch.float32) + 0.5) * stride
-    xs = (torch.arange(cols, device=device, dtype=torch.float32) + 0.5) * stride
-    sd = torch.clamp(b[..., 2] / 3, min=stride / 2)
+    ys = (torch.arange(rows, device=device, dtype=torch.float32) + 0.5) * STRIDE
+    xs = (torch.arange(cols, device=device, dtype=torch.float32) + 0.5) * STRIDE
+    sd = torch.clamp(b[..., 2] / 3, min=STRIDE / 2)
     d2 = (xs.view(1, 1, 1, cols) - b[..., 0, None, None]) ** 2 + (ys.view(1, 1, rows, 1) - b[..., 1, None, None]) ** 2
     gauss = torch.exp(-d2 / (2 * sd[..., None, None] ** 2)) * valid[..., None, None]
     if balls.shape[1] == 0:
@@ -148,8 +133,8 @@ def heatmap_targets(balls: torch.Tensor, grid: tuple[int, int], near: float = 0.
     heat = torch.where(centre, torch.ones_like(heat), heat)
     regress = heat >= near
     own = torch.gather(b, 1, owner.flatten(1)[..., None].expand(-1, -1, 3)).view(n, rows, cols, 3)
-    reg = torch.stack([own[..., 0] / stride - torch.arange(cols, device=device).view(1, 1, cols),
-                       own[..., 1] / stride - torch.arange(rows, device=device).view(1, rows, 1),
+    reg = torch.stack([own[..., 0] / STRIDE - torch.arange(cols, device=device).view(1, 1, cols),
+                       own[..., 1] / STRIDE - torch.arange(rows, device=device).view(1, rows, 1),
                        torch.log(own[..., 2].clamp(min=0.5))], 1)
     return {"heat": heat, "reg": reg * regress[:, None], "centre": centre, "regress": regress}
 
@@ -165,10 +150,9 @@ def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
     return -(positive + negative) / centre.sum().clamp(min=1)
 
 
-def peaks(maps: torch.Tensor, k: int, stride: int = STRIDE) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` strongest local maxima (3x3) of each map [N, 4, rows, cols] of ``stride`` px
-    cells: (circles [N, k, 3] as cx, cy, r in input pixels; probabilities [N, k]), best first.
-    Fewer cells than k: all."""
+def peaks(maps: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` strongest local maxima (3x3) of each map [N, 4, rows, cols]: (circles [N, k, 3]
+    as cx, cy, r in input pixels; probabilities [N, k]), best first. Fewer cells than k: all."""
     n, _, rows, cols = maps.shape
     prob = torch.sigmoid(maps[:, 0])
     local_max = F.max_pool2d(prob[:, None], 3, 1, 1)[:, 0] == prob
@@ -176,8 +160,8 @@ def peaks(maps: torch.Tensor, k: int, stride: int = STRIDE) -> tuple[torch.Tenso
     top, cell = torch.topk(score, min(k, rows * cols), dim=1)
     flat = maps[:, 1:].flatten(2)
     picked = torch.gather(flat, 2, cell[:, None].expand(n, 3, -1))
-    cx = ((cell % cols).float() + picked[:, 0]) * stride
-    cy = ((cell // cols).float() + picked[:, 1]) * stride
+    cx = ((cell % cols).float() + picked[:, 0]) * STRIDE
+    cy = ((cell // cols).float() + picked[:, 1]) * STRIDE
     r = picked[:, 2].clamp(-2.0, 8.0).exp()
     return torch.stack([cx, cy, r], -1), top
 
@@ -223,17 +207,14 @@ class ProposalTask(Task):
 
     name = "proposer"
 
-    def __init__(self, reg_weight: float = 1.0, zoom_min: float = 0.3, zoom_max: float = 1.5,
-                 stride: int = STRIDE):
+    def __init__(self, reg_weight: float = 1.0, zoom_min: float = 0.3, zoom_max: float = 1.5):
         self.reg_weight = reg_weight
-        self.stride = stride
         self.zoom_min = zoom_min
         self.zoom_max = zoom_max
 
     def targets(self, images: torch.Tensor, labels: Mapping[str, torch.Tensor] | None) -> dict[str, torch.Tensor]:
         height, width = images.shape[-2:]
-        return heatmap_targets(labels["balls"].to(images.device).float(),
-                               (height // self.stride, width // self.stride), stride=self.stride)
+        return heatmap_targets(labels["balls"].to(images.device).float(), (height // STRIDE, width // STRIDE))
 
     def loss(self, outputs, targets):
         heat = focal_loss(outputs[:, 0], targets["heat"])

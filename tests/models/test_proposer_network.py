@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from pipeline.models.proposer import (
+    STRIDE,
     BallProposer,
     ProposalTask,
     ProposerConfig,
@@ -21,12 +22,10 @@ from pipeline.models.proposer import (
 NAN = float("nan")
 
 
-@pytest.mark.parametrize("stride", [8, 4])
-def test_the_map_has_one_cell_per_stride_and_four_channels(stride):
-    torch.manual_seed(0)
-    proposer = BallProposer(ProposerConfig(input_size=(64, 48), stride=stride))
+def test_the_map_has_one_cell_per_stride_and_four_channels():
+    proposer = BallProposer(ProposerConfig(input_size=(64, 48)))
     out = proposer(torch.zeros(2, 3, 48, 64, dtype=torch.uint8))
-    assert out.shape == (2, 4, 48 // stride, 64 // stride)
+    assert out.shape == (2, 4, 48 // STRIDE, 64 // STRIDE)
     # The prior: no ball anywhere (sigmoid(-4.6) ~ 0.01) before any training.
     assert torch.sigmoid(out[:, 0]).max() < 0.05
 
@@ -37,19 +36,6 @@ def test_config_rejects_sizes_the_grid_cannot_take():
     assert ProposerConfig.from_dict(ProposerConfig().to_dict()) == ProposerConfig()
     with pytest.raises(ValueError, match="unknown proposer config keys"):
         ProposerConfig.from_dict({"depth": 3})
-    with pytest.raises(ValueError, match="stride: 4 or 8, got 2"):
-        ProposerConfig(stride=2)
-    # a checkpoint written before the stride was a setting has the 1/8 map
-    assert ProposerConfig.from_dict({"input_size": [320, 240]}).stride == 8
-
-
-def test_targets_and_peaks_on_a_quarter_grid_decode_to_the_ball():
-    balls = torch.tensor([[[21.0, 13.0, 3.0]]])
-    t = heatmap_targets(balls, (8, 10), stride=4)
-    assert t["centre"][0, 3, 5]  # 21 // 4 = 5, 13 // 4 = 3
-    maps = torch.cat([torch.where(t["centre"], 8.0, -8.0)[:, None], t["reg"]], 1)
-    circles, _ = peaks(maps, 1, stride=4)
-    assert torch.allclose(circles[0, 0], balls[0, 0], atol=1e-5)
 
 
 def test_targets_mark_the_centre_cell_with_offset_and_log_radius():
@@ -128,8 +114,7 @@ def test_augmented_balls_follow_their_pixels():
         assert abs(math.sqrt(mask.sum().item() / math.pi) - r) < 1.5
 
 
-@pytest.mark.parametrize("stride", [8, 4])
-def test_the_task_trains_the_proposer_to_find_a_disc(stride):
+def test_the_task_trains_the_proposer_to_find_a_disc():
     """A few dozen steps on frames with one bright disc each: the peak lands on the disc."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -144,8 +129,8 @@ def test_the_task_trains_the_proposer_to_find_a_disc(stride):
         balls.append([[cx, cy, r]])
     images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)
     labels = {"balls": torch.tensor(balls, dtype=torch.float32)}
-    proposer = BallProposer(ProposerConfig(input_size=(w, h), stride=stride))
-    task = ProposalTask(zoom_min=1.0, zoom_max=1.0, stride=stride)
+    proposer = BallProposer(ProposerConfig(input_size=(w, h)))
+    task = ProposalTask(zoom_min=1.0, zoom_max=1.0)
     opt = torch.optim.Adam(proposer.parameters(), 1e-2)
     for _ in range(60):
         loss, _ = task.loss(proposer(images), task.targets(images, labels))
@@ -154,6 +139,6 @@ def test_the_task_trains_the_proposer_to_find_a_disc(stride):
         opt.step()
     proposer.eval()
     with torch.no_grad():
-        circles, _ = peaks(proposer(images), 1, stride=stride)
+        circles, _ = peaks(proposer(images), 1)
     error = (circles[:, 0, :2] - labels["balls"][:, 0, :2]).norm(dim=1)
-    assert (error < stride).float().mean() >= 0.9
+    assert (error < STRIDE).float().mean() >= 0.9
