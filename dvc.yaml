@@ -279,10 +279,15 @@ stages:
       - models/pretext
       - pipeline/checkpoints.py
       - pipeline/finetune.py
+      - pipeline/hard_negatives.py
       - pipeline/imaging.py
+      - pipeline/inference.py
+      - pipeline/labelers
+      - pipeline/metrics.py
       - pipeline/models
       - pipeline/patchset.py
       - pipeline/pretext
+      - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py
       - pipeline/study.py
@@ -344,17 +349,26 @@ stages:
     cmd: >-
       python -m pipeline finetune --final metrics/results.json --splits data/splits
       --pretext models/pretext --out models/final --curves models/final --resume
+      --frames data/frames --labels data/labels/refined/labels.parquet
     deps:
       - reports/params/check.json
       - metrics/results.json
       - data/splits
+      - data/frames
+      - data/labels/refined
       - models/pretext
+      - models/proposer.pt
       - pipeline/checkpoints.py
       - pipeline/finetune.py
+      - pipeline/hard_negatives.py
       - pipeline/imaging.py
+      - pipeline/inference.py
+      - pipeline/labelers
+      - pipeline/metrics.py
       - pipeline/models
       - pipeline/patchset.py
       - pipeline/pretext
+      - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py
       - pipeline/study.py
@@ -366,7 +380,11 @@ stages:
       - finetune.reg_weight
       - finetune.ball_weight
       - finetune.final_splits
+      - finetune.hard_negatives
       - finetune.train
+      - detect
+      - patches.ball_share
+      - patches.max_overlap
     outs:
       - models/final
 

@@ -59,6 +59,7 @@ from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
 from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes  # noqa: E402
 from pipeline.frames import iter_frames  # noqa: E402
+from pipeline.hard_negatives import frame_miner  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.labels import RefineConfig  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
@@ -292,13 +293,15 @@ def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: Patc
                  pretrain_config(params_path, init), progress=False, data=data)
 
 
-def pipeline_recipe(params_path: Path, data: PatchData, init: str, seed: int, pretext_dir: Path, tmp: Path):
+def pipeline_recipe(params_path: Path, data: PatchData, init: str, seed: int, pretext_dir: Path, tmp: Path,
+                    miner=None):
     """The deployed detector trained as ``dvc repro`` trains it from ``init``: the final stage's
     model, on the patches of every split in ``finetune.final_splits`` (here train and val: the
-    fold's test frames are the test set)."""
+    fold's test frames are the test set), then its hard-negative rounds on the fold's training
+    frames (``miner``)."""
     config, train_config, model_config = finetune_stage.load_config(params_path)
     finetune_stage.finetune(tmp, init, seed, tmp / "models", tmp / "curves", config, train_config, model_config,
-                            pretext_dir=pretext_dir, progress=False, data=data, final=True)
+                            pretext_dir=pretext_dir, progress=False, data=data, final=True, miner=miner)
     ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.FINAL}.pt")
     detector = BallDetector(ckpt.config)
     load_into_detector(detector, ckpt)
@@ -464,6 +467,7 @@ def main(argv=None) -> int:
         shares = (ball_share * (1 - patches_config.share_jitter), ball_share * (1 + patches_config.share_jitter))
         coverage_rows: list[dict] = []
         prelabel_threshold = float(load_section(params_path, "prelabel").get("score_threshold", 0.6))
+        hard_negatives = finetune_stage.load_config(params_path)[0].hard_negatives
         started = time.perf_counter()
         frames, index, labels, groups = load_set(args.data, refine)
         folds = grouped_folds(groups, args.folds)
@@ -494,6 +498,12 @@ def main(argv=None) -> int:
                           f"{c['windows_per_frame']:.1f} windows a frame", flush=True)
                 print(f"fold {k} proposer trained in {time.perf_counter() - t0:.0f} s", flush=True)
                 generator = learned if detect_config.proposals == "learned" else None
+            # The final stage's hard-negative rounds mine the fold's training frames, with the fold's candidates.
+            miner = frame_miner(lambda ids=train_ids: ((f, frames[f]) for f in ids),
+                                labels[labels["frame_id"].isin(train_ids)], detect_config, patches_config,
+                                hard_negatives, generator or ClassicalProposals(detect_config.classical_scales,
+                                                                                detect_config.max_candidates,
+                                                                                ball_share))
             pretext_dir = Path(tmp) / f"fold{k}-pretext"
             pretext_dir.mkdir()
             for init in args.inits:
@@ -503,8 +513,8 @@ def main(argv=None) -> int:
                     print(f"fold {k} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
             for seed in [] if args.candidates_only else args.seeds:
                 recipes = [("pipeline" if init == finetune_stage.RANDOM else f"pipeline {init}",
-                            lambda s=seed, k=k, i=init: pipeline_recipe(params_path, data, i, s, pretext_dir,
-                                                                        Path(tmp) / f"fold{k}-{i}-{s}"))
+                            lambda s=seed, k=k, i=init, m=miner: pipeline_recipe(
+                                params_path, data, i, s, pretext_dir, Path(tmp) / f"fold{k}-{i}-{s}", m))
                            for init in args.inits]
                 if not args.no_reference:
                     recipes.append(("reference", lambda s=seed: reference_recipe(train_ids, frames, labels, s)))

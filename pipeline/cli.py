@@ -134,12 +134,25 @@ def _finetune(args: argparse.Namespace) -> None:
         raise PipelineError("finetune: give --init and --seed, or --final RESULTS")
     else:
         init, seed = args.init, args.seed
+    miner = None
+    if args.final and config.hard_negatives.rounds:
+        from pipeline.hard_negatives import store_miner
+        from pipeline.patchset import PatchesConfig
+        from pipeline.proposals import DetectConfig
+
+        if not args.frames or not args.labels:
+            raise PipelineError("finetune --final: finetune.hard_negatives.rounds > 0 mines the training frames; "
+                                "give --frames (the frames store) and --labels (the refined labels table)")
+        miner = store_miner(Path(args.frames), Path(args.labels), Path(args.splits) / "manifest.csv",
+                            config.final_splits, stage_config(DetectConfig, args.params, "detect"),
+                            stage_config(PatchesConfig, args.params, "patches"), config.hard_negatives)
     runs = finetune(Path(args.splits), init, seed, Path(args.out), Path(args.curves), config, train, model,
                     pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet,
-                    final=bool(args.final))
+                    final=bool(args.final), miner=miner)
     for r in runs:
-        print(f"finetune {r.name}: {r.train_patches} train patches, best val loss {r.best_val_loss:.4f} at epoch "
-              f"{r.best_epoch} ({r.seconds:.0f} s)")
+        hard = f", then {' + '.join(map(str, r.hard_negatives))} hard negatives" if r.hard_negatives else ""
+        print(f"finetune {r.name}: {r.train_patches} train patches{hard}, best val loss {r.best_val_loss:.4f} at "
+              f"epoch {r.best_epoch} ({r.seconds:.0f} s)")
 
 
 def _proposer(args: argparse.Namespace) -> None:
@@ -465,6 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
     p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt (final.pt with --final)")
     p.add_argument("--curves", required=True, help="folder for the per-epoch CSVs")
+    p.add_argument("--frames", help="--final with finetune.hard_negatives.rounds > 0: the frames store to mine")
+    p.add_argument("--labels", help="--final with hard negatives: the refined labels table (labels.parquet)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
     p.set_defaults(run=_finetune)
 

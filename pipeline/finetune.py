@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +27,7 @@ from pipeline.models import BallDetector, ModelConfig, split_state
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
 from pipeline.params import build, load_section
-from pipeline.study import PretextParams, load_splits, run_name
+from pipeline.study import HardNegativesConfig, Miner, PretextParams, load_splits, run_name
 from pipeline.training import PatchData, TrainConfig, fit, seed_everything, select_device
 
 RANDOM = "random"
@@ -45,6 +45,7 @@ class FinetuneConfig:
     reg_weight: float = 10.0  # weight of the (x, y, r) L1 term against the BCE
     ball_weight: float = 1.0  # weight of ball patches in the BCE (no-ball patches: 1)
     final_splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])  # the deployed model learns these
+    hard_negatives: HardNegativesConfig = field(default_factory=HardNegativesConfig)  # the deployed model's rounds
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
@@ -119,16 +120,21 @@ class FinetuneRun:
     best_epoch: int
     best_val_loss: float
     seconds: float
+    hard_negatives: list[int] = field(default_factory=list)  # mined per round
 
 
 def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
              train_config: TrainConfig, model_config: ModelConfig, pretext_dir: Path = Path("models/pretext"),
              resume: bool = False, progress: bool = True, data: PatchData | None = None,
-             final: bool = False) -> list[FinetuneRun]:
+             final: bool = False, miner: Miner | None = None) -> list[FinetuneRun]:
     """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
     ``curves_dir/<run>.csv`` per fraction (``run_name``). ``final``: one model, ``final.pt``,
     on every patch of ``config.final_splits`` (the deployed model, after the study chose the
-    initialisation and seed)."""
+    initialisation and seed), then ``config.hard_negatives.rounds`` rounds of training on the
+    hard negatives ``miner`` finds (``pipeline.hard_negatives``; needed when rounds > 0)."""
+    rounds = config.hard_negatives.rounds if final else 0
+    if rounds and miner is None:
+        raise ValueError("finetune.hard_negatives.rounds > 0 needs a miner of the training frames")
     data = data if data is not None else load_splits(splits_dir)
     if data.size != model_config.patch_size:
         model_config = ModelConfig(**{**model_config.to_dict(), "patch_size": data.size})
@@ -154,6 +160,16 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
         state_path = Path(out_dir).parent / f".{Path(out_dir).name}.{name}.state.pt"
         result = fit(task, detector, subset, val, train_config, state_path=state_path,
                      metrics_csv=Path(curves_dir) / f"{name}.csv", resume=resume, progress=progress)
+        states, mined = [result.state_path], []
+        for round_ in range(1, rounds + 1):
+            negatives = miner(detector, round_)
+            mined.append(len(negatives))
+            subset = subset.concat(negatives.to(device))
+            result = fit(task, detector, subset, val, replace(train_config, steps=config.hard_negatives.steps),
+                         state_path=state_path.with_name(f"{state_path.name}.hard{round_}"),
+                         metrics_csv=Path(curves_dir) / f"{name}-hard{round_}.csv", resume=resume,
+                         progress=progress)
+            states.append(result.state_path)
         extractor_state, heads_state = split_state(detector)
         best = {k: v for k, v in result.best_metrics.items() if k not in ("epoch", "seconds", "lr")}
         save_checkpoint(Path(out_dir) / f"{name}.pt", kind="detector", extractor_state=extractor_state,
@@ -163,8 +179,11 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
                                "reg_weight": config.reg_weight, "ball_weight": config.ball_weight,
                                "train": asdict(train_config),
                                "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
-                               "steps_run": result.steps_run})
-        result.state_path.unlink(missing_ok=True)
-        runs.append(FinetuneRun(name, fraction, len(index), result.best_epoch, result.best_val_loss,
-                                time.perf_counter() - started))
+                               "steps_run": result.steps_run,
+                               **({"hard_negatives": {**asdict(config.hard_negatives), "mined": mined}}
+                                  if rounds else {})})
+        for state in states:
+            state.unlink(missing_ok=True)
+        runs.append(FinetuneRun(name, fraction, len(subset), result.best_epoch, result.best_val_loss,
+                                time.perf_counter() - started, mined))
     return runs

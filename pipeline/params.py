@@ -60,7 +60,8 @@ def _check(value, hint) -> bool:
 def build(cls, values: dict, section: str):
     """Instantiate the dataclass ``cls`` from ``values``; every problem listed in one error.
 
-    A dataclass may define ``validate(self) -> list[str]`` for range checks.
+    A dataclass may define ``validate(self) -> list[str]`` for range checks; a field typed as a
+    dataclass is a nested section, built the same way.
     """
     obj, problems = build_checked(cls, values, section)
     if problems:
@@ -77,7 +78,10 @@ def build_checked(cls, values: dict, section: str):
     problems = [f"{section}.{k}: unknown setting (known: {known})" for k in values if k not in fields]
     typed = {}
     for name in fields & values.keys():
-        if _check(values[name], hints[name]):
+        if dataclasses.is_dataclass(hints[name]) and isinstance(values[name], dict):  # a nested section
+            typed[name], nested = build_checked(hints[name], values[name], f"{section}.{name}")
+            problems += nested
+        elif _check(values[name], hints[name]):
             typed[name] = values[name]
         else:
             problems.append(f"{section}.{name}: expected {_describe(hints[name])}, got {values[name]!r}")
@@ -89,6 +93,8 @@ def build_checked(cls, values: dict, section: str):
 
 
 def _describe(hint) -> str:
+    if dataclasses.is_dataclass(hint):
+        return "a mapping of " + ", ".join(f.name for f in dataclasses.fields(hint))
     return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
 
 

@@ -94,7 +94,7 @@ def check_labels(labels: pd.DataFrame, index: pd.DataFrame, path: Path) -> None:
 EDGE_BAND = (CENTRE_MARGIN, 0.3)  # patches.edge_share: the ball centre this far from the window's edge
 
 
-def _overlap(x0: float, y0: float, side: float, boxes: list[tuple[float, float, float, float, float]]) -> float:
+def ball_overlap(x0: float, y0: float, side: float, boxes: list[tuple[float, float, float, float, float]]) -> float:
     """Largest share of a ball box (x1, y1, x2, y2, area) covered by the window. Plain floats:
     a frame holds a handful of balls, and numpy's per-call cost would dominate."""
     x1w, y1w = x0 + side, y0 + side
@@ -201,7 +201,7 @@ def cut_frame(meta: dict, rgb: np.ndarray, balls: np.ndarray, origins: list[str]
             side = min(2 * r / share, float(min(width, height)))
             dx, dy = rng.uniform(-config.offset_jitter, config.offset_jitter, 2) * side
             x0, y0 = window_inside(cx + dx, cy + dy, side, width, height)
-            if _overlap(x0, y0, side, ball_boxes) > config.max_overlap:
+            if ball_overlap(x0, y0, side, ball_boxes) > config.max_overlap:
                 continue
             rows.append({**base, "patch_id": f"{meta['frame_id']}_{kind}_{made[kind]}", "label": 0, "kind": kind,
                          "x": math.nan, "y": math.nan, "r": math.nan, "cut_by_border": False,

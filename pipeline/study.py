@@ -1,15 +1,18 @@
 """What the study's training and evaluation stages share about their data and runs: the split
 stage's folder as patches in memory (:func:`load_splits`), the ``pretext`` section (the pretext
-tasks and the detector config that pretraining and fine-tuning both build), and the name of one
-fine-tuned run, by which finetune writes a model and evaluate finds it.
+tasks and the detector config that pretraining and fine-tuning both build), the name of one
+fine-tuned run, by which finetune writes a model and evaluate finds it, and the settings of the
+deployed model's hard-negative rounds (which ``pipeline.hard_negatives`` mines for finetune).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import pandas as pd
+from torch import nn
 
 from pipeline.errors import InputError, ParamsError
 from pipeline.models import ModelConfig
@@ -69,3 +72,29 @@ def load_splits(splits_dir: str | Path) -> PatchData:
 def run_name(init: str, seed: int, fraction: float) -> str:
     """``<init>-<seed>-<fraction>``: the file stem of one fine-tuned model and its curves."""
     return f"{init}-{seed}-{fraction:g}"
+
+
+@dataclass
+class HardNegativesConfig:
+    """``finetune.hard_negatives`` of params.yaml: the deployed model's mining rounds."""
+
+    rounds: int = 0  # 0: none
+    threshold: float = 0.3  # detections at least this sure are mined
+    per_frame: int = 4  # the strongest wrong detections kept per frame
+    steps: int = 250  # training steps per round, from the weights of the round before
+
+    def validate(self) -> list[str]:
+        problems = []
+        if self.rounds < 0:
+            problems.append(f"rounds: must be >= 0, got {self.rounds}")
+        if not 0 < self.threshold < 1:
+            problems.append(f"threshold: must be in (0, 1), got {self.threshold}")
+        if self.per_frame < 1:
+            problems.append(f"per_frame: must be >= 1, got {self.per_frame}")
+        if self.steps < 1:
+            problems.append(f"steps: must be >= 1, got {self.steps}")
+        return problems
+
+
+#: (detector, round) -> the hard negatives it finds on the training frames
+Miner = Callable[[nn.Module, int], PatchData]

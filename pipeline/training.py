@@ -182,6 +182,12 @@ class _InMemory:
     def to(self, device: torch.device | str):
         return self._map(lambda v: v.to(device), lambda v: v)
 
+    def concat(self, other):
+        """These items, then ``other``'s (same type; on this data's device)."""
+        values = {f.name: (getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self)}
+        return type(self)(**{k: torch.cat([a, b.to(a.device)]) if isinstance(a, torch.Tensor) else np.concatenate([a, b])
+                             for k, (a, b) in values.items()})
+
     def _map(self, tensor: Callable, array: Callable):
         """A copy with ``tensor`` applied to every tensor field and ``array`` to the numpy ones."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -15,10 +15,12 @@ from pipeline.errors import InputError
 from pipeline.evaluate import evaluate, evaluate_images
 from pipeline.metrics import interval
 from pipeline.finetune import FinetuneConfig, chosen_run, finetune, nested_subsets
+from pipeline.hard_negatives import as_patch_data
 from pipeline.models import ModelConfig, load_checkpoint
 from pipeline.patchset import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.labels import RefineConfig
+from pipeline.study import HardNegativesConfig
 from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=3)
@@ -77,6 +79,30 @@ def test_the_final_model_learns_from_every_final_split(study, tmp_path):
     assert run.name == "final" and ckpt.extra["splits"] == ["train", "val", "test"]
     assert only_train["splits"] == ["train"] and run.train_patches == 96 > only_train["train_patches"]
     assert FinetuneConfig(final_splits=["val", "test"]).validate()[0].startswith("final_splits: the train split")
+
+
+def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):
+    root, _ = study
+    config = FinetuneConfig(hard_negatives=HardNegativesConfig(rounds=2, steps=3))
+    seen = []
+
+    def miner(detector, round_):
+        seen.append((type(detector).__name__, round_))
+        patches = np.full((5, 32, 32, 3), 40 * round_, np.uint8)
+        return as_patch_data(patches, ["f"] * 5, round_)
+
+    [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
+                     progress=False, final=True, miner=miner)
+    assert seen == [("BallDetector", 1), ("BallDetector", 2)]
+    assert run.hard_negatives == [5, 5] and run.train_patches == 96 + 10
+    extra = load_checkpoint(tmp_path / "m" / "final.pt").extra
+    assert extra["hard_negatives"]["mined"] == [5, 5] and extra["steps_run"] == 3  # the last round's budget
+    assert (tmp_path / "c" / "final-hard2.csv").is_file()
+    assert not list(tmp_path.glob(".m.*state*"))  # every round's resume state cleaned up
+    # the study's runs never mine; the final one must be given the frames to mine
+    with pytest.raises(ValueError, match="needs a miner"):
+        finetune(root / "splits", "random", 0, tmp_path / "m2", tmp_path / "c2", config, FAST, ModelConfig(),
+                 progress=False, final=True)
 
 
 def test_chosen_run_reads_evaluates_choice(tmp_path):

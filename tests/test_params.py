@@ -38,11 +38,15 @@ def test_every_problem_of_every_section_in_one_message(tmp_path, capsys):
         d["maml"]["inner_lr"] = -0.1
         d["finetun"] = {"seeds": [0]}  # a misspelt section
         d["export"]["opset"] = 17.5
+        d["finetune"]["hard_negatives"]["per_frame"] = 0  # a nested section's range
+        d["finetune"]["hard_negatives"]["round"] = 1  # ... and its own names
 
     path = _edited(tmp_path, edit)
     problems = check_file(path)
     expected = ["train.lr", "detect.nms_iou", "simulate.logs", "split.group_by", "pretext.triplet",
-                "finetune.inits", "maml.inner_lr", "finetun: unknown section", "export.opset"]
+                "finetune.inits", "maml.inner_lr", "finetun: unknown section", "export.opset",
+                "finetune.hard_negatives.per_frame: must be >= 1",
+                "finetune.hard_negatives.round: unknown setting (known: per_frame, rounds, steps, threshold)"]
     for key in expected:
         assert sum(p.startswith(key) for p in problems) == 1, (key, problems)
     assert len(problems) == len(expected)
