@@ -125,8 +125,9 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   ball_weight: 1.0       # BCE weight of ball patches against no-ball ones
   final_splits: [train, val, test]   # stage final: the deployed model, the chosen init and seed trained on these
   # Stage final, then: rounds of detect on those frames, its wrong detections >= threshold as no-ball
-  # patches (per_frame strongest a frame), and `steps` more steps on everything (pipeline/hard_negatives.py).
-  hard_negatives: {rounds: 0, threshold: 0.3, per_frame: 4, steps: 250}   # 0: measured no help yet (README)
+  # patches (per_frame strongest a frame), and the model trained again from its initialisation on
+  # everything (pipeline/hard_negatives.py).
+  hard_negatives: {rounds: 0, threshold: 0.3, per_frame: 4}
   # A budget in optimizer steps, the same for every label fraction and initialisation; the last
   # epoch's weights (a small val split is a noisy judge of the best epoch).
   # The demo's budget fits its 15 minutes; real frames want more (the README's recipe: 1500).

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -130,8 +130,9 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
     """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
     ``curves_dir/<run>.csv`` per fraction (``run_name``). ``final``: one model, ``final.pt``,
     on every patch of ``config.final_splits`` (the deployed model, after the study chose the
-    initialisation and seed), then ``config.hard_negatives.rounds`` rounds of training on the
-    hard negatives ``miner`` finds (``pipeline.hard_negatives``; needed when rounds > 0)."""
+    initialisation and seed), then ``config.hard_negatives.rounds`` rounds: the model trained
+    again from ``init`` on those patches plus every hard negative ``miner`` found on the frames
+    (``pipeline.hard_negatives``; needed when rounds > 0)."""
     rounds = config.hard_negatives.rounds if final else 0
     if rounds and miner is None:
         raise ValueError("finetune.hard_negatives.rounds > 0 needs a miner of the training frames")
@@ -165,7 +166,8 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
             negatives = miner(detector, round_)
             mined.append(len(negatives))
             subset = subset.concat(negatives.to(device))
-            result = fit(task, detector, subset, val, replace(train_config, steps=config.hard_negatives.steps),
+            detector, _ = initial_detector(init, seed, model_config, pretext_dir)
+            result = fit(task, detector, subset, val, train_config,
                          state_path=state_path.with_name(f"{state_path.name}.hard{round_}"),
                          metrics_csv=Path(curves_dir) / f"{name}-hard{round_}.csv", resume=resume,
                          progress=progress)

@@ -6,9 +6,11 @@ at what full-frame detection will show the model; mining asks the model itself. 
 detection exactly as stage ``detect`` does (the configured candidates, the re-cut views, NMS) on
 the training frames, keeps the detections of at least ``threshold`` whose window overlaps no
 labelled ball beyond ``patches.max_overlap`` (the rule every negative follows), the
-``per_frame`` strongest per frame, cuts each window to the model's input as detection saw it,
-and trains on the training patches plus every negative mined so far for ``steps`` more steps
-from the weights of the round before.
+``per_frame`` strongest per frame, and cuts each window to the model's input as detection saw
+it. The model is then trained again from its initialisation, with the same budget, on the
+training patches plus every negative mined so far (bootstrapping, as Dalal and Triggs mined
+pedestrians): measured, continuing from the trained weights instead lost full-frame mAP to the
+second learning-rate schedule alone (README).
 """
 
 from __future__ import annotations

@@ -81,7 +81,6 @@ class HardNegativesConfig:
     rounds: int = 0  # 0: none
     threshold: float = 0.3  # detections at least this sure are mined
     per_frame: int = 4  # the strongest wrong detections kept per frame
-    steps: int = 250  # training steps per round, from the weights of the round before
 
     def validate(self) -> list[str]:
         problems = []
@@ -91,8 +90,6 @@ class HardNegativesConfig:
             problems.append(f"threshold: must be in (0, 1), got {self.threshold}")
         if self.per_frame < 1:
             problems.append(f"per_frame: must be >= 1, got {self.per_frame}")
-        if self.steps < 1:
-            problems.append(f"steps: must be >= 1, got {self.steps}")
         return problems
 
 

@@ -83,20 +83,21 @@ def test_the_final_model_learns_from_every_final_split(study, tmp_path):
 
 def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):
     root, _ = study
-    config = FinetuneConfig(hard_negatives=HardNegativesConfig(rounds=2, steps=3))
+    config = FinetuneConfig(hard_negatives=HardNegativesConfig(rounds=2))
     seen = []
 
     def miner(detector, round_):
-        seen.append((type(detector).__name__, round_))
+        seen.append((type(detector).__name__, round_, id(detector)))
         patches = np.full((5, 32, 32, 3), 40 * round_, np.uint8)
         return as_patch_data(patches, ["f"] * 5, round_)
 
     [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
                      progress=False, final=True, miner=miner)
-    assert seen == [("BallDetector", 1), ("BallDetector", 2)]
+    assert [s[:2] for s in seen] == [("BallDetector", 1), ("BallDetector", 2)]
+    assert seen[0][2] != seen[1][2]  # each round trains a model afresh from the initialisation
     assert run.hard_negatives == [5, 5] and run.train_patches == 96 + 10
     extra = load_checkpoint(tmp_path / "m" / "final.pt").extra
-    assert extra["hard_negatives"]["mined"] == [5, 5] and extra["steps_run"] == 3  # the last round's budget
+    assert extra["hard_negatives"]["mined"] == [5, 5] and extra["train_patches"] == 96
     assert (tmp_path / "c" / "final-hard2.csv").is_file()
     assert not list(tmp_path.glob(".m.*state*"))  # every round's resume state cleaned up
     # the study's runs never mine; the final one must be given the frames to mine

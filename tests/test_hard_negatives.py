@@ -93,7 +93,6 @@ def test_the_frame_miner_reads_labels_and_names_its_round():
 
 @pytest.mark.parametrize("bad, message", [({"rounds": -1}, "rounds: must be >= 0"),
                                           ({"threshold": 1.0}, "threshold: must be in (0, 1)"),
-                                          ({"per_frame": 0}, "per_frame: must be >= 1"),
-                                          ({"steps": 0}, "steps: must be >= 1")])
+                                          ({"per_frame": 0}, "per_frame: must be >= 1")])
 def test_settings_out_of_range_are_named(bad, message):
     assert any(p.startswith(message) for p in HardNegativesConfig(**bad).validate())

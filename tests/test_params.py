@@ -46,7 +46,7 @@ def test_every_problem_of_every_section_in_one_message(tmp_path, capsys):
     expected = ["train.lr", "detect.nms_iou", "simulate.logs", "split.group_by", "pretext.triplet",
                 "finetune.inits", "maml.inner_lr", "finetun: unknown section", "export.opset",
                 "finetune.hard_negatives.per_frame: must be >= 1",
-                "finetune.hard_negatives.round: unknown setting (known: per_frame, rounds, steps, threshold)"]
+                "finetune.hard_negatives.round: unknown setting (known: per_frame, rounds, threshold)"]
     for key in expected:
         assert sum(p.startswith(key) for p in problems) == 1, (key, problems)
     assert len(problems) == len(expected)
