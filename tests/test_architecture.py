@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from imports import imported_modules, module_file
+
 from pipeline.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,25 +42,13 @@ def module_name(path: Path) -> str:
 
 
 def is_module(name: str) -> bool:
-    path = ROOT.joinpath(*name.split("."))
-    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+    return module_file(name) is not None
 
 
 def imports(tree: ast.AST, package: str) -> set[str]:
-    """``pipeline`` modules imported anywhere in ``tree``; ``from a import b`` counts ``a.b`` when
-    ``b`` is a module, else ``a``."""
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:  # relative: resolve against the importing package
-                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(parts + ([base] if base else []))
-            for a in node.names:
-                found.add(f"{base}.{a.name}" if is_module(f"{base}.{a.name}") else base)
-    return {m for m in found if m.split(".")[0] == "pipeline" and is_module(m)}
+    """``pipeline`` modules imported anywhere in ``tree`` (``from pipeline import x`` counts x, not
+    the package itself)."""
+    return imported_modules(tree, package) - {"pipeline"}
 
 
 def graph() -> dict[str, set[str]]:

@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from imports import imported_modules, module_file
+
 from pipeline.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,33 +26,6 @@ PACKAGE = ROOT / "pipeline"
 # params file's reader (check-params depends on it and heads every stage), package markers.
 EXEMPT = {"pipeline/errors.py", "pipeline/cli.py", "pipeline/params.py", "pipeline/__init__.py",
           "pipeline/__main__.py"}
-
-
-def module_file(name: str) -> Path | None:
-    """``pipeline.a.b`` -> its file (module or package ``__init__``); None outside the package."""
-    if name != "pipeline" and not name.startswith("pipeline."):
-        return None
-    path = ROOT.joinpath(*name.split("."))
-    for candidate in (path.with_suffix(".py"), path / "__init__.py"):
-        if candidate.is_file():
-            return candidate
-    return None
-
-
-def imported_modules(tree: ast.AST, package: str) -> set[str]:
-    """``pipeline`` modules imported anywhere in ``tree`` (``from pipeline import x`` counts x)."""
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:  # relative: resolve against the importing package
-                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(parts + ([base] if base else []))
-            found.add(base)
-            found.update(f"{base}.{a.name}" for a in node.names)
-    return {m for m in found if module_file(m) is not None}
 
 
 def code_of(handler) -> set[str]:
