@@ -127,7 +127,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   # Stage final, then: rounds of detect on those frames, its wrong detections >= threshold as no-ball
   # patches (per_frame strongest a frame), and the model trained again from its initialisation on
   # everything (pipeline/hard_negatives.py).
-  hard_negatives: {rounds: 0, threshold: 0.3, per_frame: 4}
+  hard_negatives: {rounds: 1, threshold: 0.3, per_frame: 4}
   # A budget in optimizer steps, the same for every label fraction and initialisation; the last
   # epoch's weights (a small val split is a noisy judge of the best epoch).
   # The demo's budget fits its 15 minutes; real frames want more (the README's recipe: 1500).
