@@ -23,7 +23,8 @@ from pipeline.windows import ball_window, crop
 
 # ------------------------------------------------------------------------------ the model
 class TorchScorer:
-    """A BallDetector in eager PyTorch: uint8 patches (N, S, S, 3) -> (prob (N,), xyr (N, 3))."""
+    """A BallDetector in eager PyTorch, on whatever device it lives on (a model mid-training may be
+    on the GPU): uint8 patches (N, S, S, 3) -> (prob (N,), xyr (N, 3)) as numpy."""
 
     def __init__(self, detector):
         import torch
@@ -31,13 +32,15 @@ class TorchScorer:
         self.torch = torch
         self.detector = detector.eval()
         self.patch_size = detector.config.patch_size
+        weight = next(detector.parameters(), None)
+        self.device = weight.device if weight is not None else torch.device("cpu")
 
     def __call__(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         torch = self.torch
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(patches)).permute(0, 3, 1, 2).float()
+            x = torch.from_numpy(np.ascontiguousarray(patches)).to(self.device).permute(0, 3, 1, 2).float()
             logits, xyr = self.detector(x)
-            return torch.sigmoid(logits).numpy().astype(np.float32), xyr.float().numpy()
+            return torch.sigmoid(logits).cpu().numpy().astype(np.float32), xyr.float().cpu().numpy()
 
 
 class OnnxScorer:
