@@ -150,7 +150,7 @@ def _finetune(args: argparse.Namespace) -> None:
                     pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet,
                     final=bool(args.final), miner=miner)
     for r in runs:
-        hard = f", then {' + '.join(map(str, r.hard_negatives))} hard negatives" if r.hard_negatives else ""
+        hard = f" ({' + '.join(map(str, r.hard_negatives))} of them mined hard negatives)" if r.hard_negatives else ""
         print(f"finetune {r.name}: {r.train_patches} train patches{hard}, best val loss {r.best_val_loss:.4f} at "
               f"epoch {r.best_epoch} ({r.seconds:.0f} s)")
 
