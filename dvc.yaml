@@ -279,15 +279,10 @@ stages:
       - models/pretext
       - pipeline/checkpoints.py
       - pipeline/finetune.py
-      - pipeline/hard_negatives.py
       - pipeline/imaging.py
-      - pipeline/inference.py
-      - pipeline/labelers
-      - pipeline/metrics.py
       - pipeline/models
       - pipeline/patchset.py
       - pipeline/pretext
-      - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py
       - pipeline/study.py
@@ -347,7 +342,7 @@ stages:
   final:
     desc: The deployed model - the initialisation and seed evaluate chose, fine-tuned on finetune.final_splits
     cmd: >-
-      python -m pipeline finetune --final metrics/results.json --splits data/splits
+      python -m pipeline final --results metrics/results.json --splits data/splits
       --pretext models/pretext --out models/final --curves models/final --resume
       --frames data/frames --labels data/labels/refined/labels.parquet
     deps:

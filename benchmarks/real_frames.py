@@ -12,8 +12,8 @@ in the same run:
   any ``-S`` overrides, as ``dvc exp run -S``):
   frames and labels read as ``extract`` / ``import-labels`` read them, training patches cut by
   the patches stage's code, a val split of whole sequences dealt out by the split stage's
-  ``assign`` (``split.fractions`` train : val), and the final stage's model (``finetune
-  --final``: random init, trained on ``finetune.final_splits``), the model ``export`` deploys;
+  ``assign`` (``split.fractions`` train : val), and the final stage's model (random init,
+  trained on ``finetune.final_splits``, then its hard-negative rounds), the model ``export`` deploys;
 * **reference**: a plain PyTorch script written independently of the pipeline (its own model of
   the same architecture with BatchNorm, its own patch sampler and loop: AdamW, one-cycle LR, 30
   epochs, 4 crops per labelled ball, 8 negatives per frame incl. robots' feet).

@@ -125,30 +125,38 @@ def _pretrain(args: argparse.Namespace) -> None:
 
 
 def _finetune(args: argparse.Namespace) -> None:
+    from pipeline.finetune import finetune, load_config
+
+    config, train, model = load_config(args.params)
+    runs = finetune(Path(args.splits), args.init, args.seed, Path(args.out), Path(args.curves), config, train, model,
+                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet)
+    _print_runs(runs)
+
+
+def _final(args: argparse.Namespace) -> None:
     from pipeline.finetune import chosen_run, finetune, load_config
 
     config, train, model = load_config(args.params)
-    if args.final:
-        init, seed = chosen_run(args.final)
-    elif args.init is None or args.seed is None:
-        raise PipelineError("finetune: give --init and --seed, or --final RESULTS")
-    else:
-        init, seed = args.init, args.seed
+    init, seed = chosen_run(args.results)
     miner = None
-    if args.final and config.hard_negatives.rounds:
+    if config.hard_negatives.rounds:
         from pipeline.hard_negatives import store_miner
         from pipeline.patchset import PatchesConfig
         from pipeline.proposals import DetectConfig
 
         if not args.frames or not args.labels:
-            raise PipelineError("finetune --final: finetune.hard_negatives.rounds > 0 mines the training frames; "
-                                "give --frames (the frames store) and --labels (the refined labels table)")
+            raise PipelineError("final: finetune.hard_negatives.rounds > 0 mines the training frames; give --frames "
+                                "(the frames store) and --labels (the refined labels table), or set rounds to 0")
         miner = store_miner(Path(args.frames), Path(args.labels), Path(args.splits) / "manifest.csv",
                             config.final_splits, stage_config(DetectConfig, args.params, "detect"),
                             stage_config(PatchesConfig, args.params, "patches"), config.hard_negatives)
     runs = finetune(Path(args.splits), init, seed, Path(args.out), Path(args.curves), config, train, model,
-                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet,
-                    final=bool(args.final), miner=miner)
+                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet, final=True,
+                    miner=miner)
+    _print_runs(runs)
+
+
+def _print_runs(runs) -> None:
     for r in runs:
         hard = f" ({' + '.join(map(str, r.hard_negatives))} of them mined hard negatives)" if r.hard_negatives else ""
         print(f"finetune {r.name}: {r.train_patches} train patches{hard}, best val loss {r.best_val_loss:.4f} at "
@@ -468,20 +476,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("finetune", help="train the ball detector from one initialisation at every label fraction",
                        description="Fine-tune the detector (BCE + x/y/r L1) on the train split from an "
                                    "initialisation (random, or models/pretext/<init>.pt) with the budget of "
-                                   "finetune.train; one model and curve per finetune.label_fractions entry. "
-                                   "--final: the deployed model, on finetune.final_splits.")
-    p.add_argument("--init", help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
-    p.add_argument("--seed", type=int, help="seed of the run (weights, data order, label subsets)")
-    p.add_argument("--final", metavar="RESULTS", help="the deployed model: the initialisation and seed evaluate chose "
-                                                      "(metrics/results.json), trained on finetune.final_splits")
+                                   "finetune.train; one model and curve per finetune.label_fractions entry.")
+    p.add_argument("--init", required=True, help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
+    p.add_argument("--seed", type=int, required=True, help="seed of the run (weights, data order, label subsets)")
     p.add_argument("--splits", required=True, help="folder written by split")
     p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
-    p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt (final.pt with --final)")
+    p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt")
     p.add_argument("--curves", required=True, help="folder for the per-epoch CSVs")
-    p.add_argument("--frames", help="--final with finetune.hard_negatives.rounds > 0: the frames store to mine")
-    p.add_argument("--labels", help="--final with hard negatives: the refined labels table (labels.parquet)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
     p.set_defaults(run=_finetune)
+
+    p = sub.add_parser("final", help="the deployed model: the chosen initialisation and seed on finetune.final_splits",
+                       description="Train the initialisation and seed the evaluate stage chose once more, on "
+                                   "every split of finetune.final_splits, then finetune.hard_negatives.rounds "
+                                   "rounds of retraining with its own wrong detections on those frames.")
+    p.add_argument("--results", required=True, help="the evaluate stage's results.json (its chosen run)")
+    p.add_argument("--splits", required=True, help="folder written by split")
+    p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
+    p.add_argument("--out", required=True, help="folder for final.pt")
+    p.add_argument("--curves", required=True, help="folder for the per-epoch CSVs")
+    p.add_argument("--frames", help="the frames store to mine hard negatives on (with finetune.hard_negatives.rounds > 0)")
+    p.add_argument("--labels", help="the refined labels table (labels.parquet) of those frames")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
+    p.set_defaults(run=_final)
 
     p = sub.add_parser("proposer", help="train the ball proposer on whole frames; candidate coverage",
                        description="Train the network that proposes ball candidates on whole frames "
@@ -572,7 +589,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and write the model card.")
     p.add_argument("--results", default="metrics/results.json", help="evaluate's results (default: %(default)s)")
     p.add_argument("--model", help="export this checkpoint instead of the chosen one: the final model "
-                                   "(finetune --final) of the chosen run")
+                                   "(stage final) of the chosen run")
     p.add_argument("--out", default="models/ball_detector.onnx", help="ONNX file (default: %(default)s)")
     p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")

@@ -7,8 +7,9 @@ checkpoint has them) of ``models/pretext/<init>.pt``: a pretext task or MAML. La
 each fraction trains on a nested, class-stratified subset of the train split (the subset for
 0.1 lies inside the one for 0.25), drawn from the run's seed and the same for every
 initialisation, so initialisations are compared on identical data. Validation always uses
-the whole val split. ``--final``: the deployed model, the initialisation and seed the evaluate
-stage chose, trained once more on every split of ``finetune.final_splits``.
+the whole val split. Stage ``final`` (``python -m pipeline final``): the deployed model, the
+initialisation and seed the evaluate stage chose, trained once more on every split of
+``finetune.final_splits``, then its hard-negative rounds.
 """
 
 from __future__ import annotations

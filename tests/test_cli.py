@@ -20,7 +20,7 @@ def commands() -> list[str]:
 
 def test_every_command_has_help():
     assert {"simulate", "extract", "prelabel", "patches", "export-labels", "import-labels", "split", "pretrain",
-            "maml", "adapt", "finetune", "evaluate", "report", "detect", "export"} <= set(commands())
+            "maml", "adapt", "finetune", "final", "evaluate", "report", "detect", "export"} <= set(commands())
     for command in commands():
         done = subprocess.run([sys.executable, "-m", "pipeline", command, "--help"], cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
@@ -74,6 +74,18 @@ def test_bad_input_exits_non_zero_with_the_file_named(tmp_path, capsys):
     assert code == 1
     assert f"error: {bad}: unknown log format" in err and "Traceback" not in err
     assert not (tmp_path / "f").exists()
+
+
+def test_final_says_what_its_hard_negative_rounds_need(tmp_path, capsys):
+    params = tmp_path / "params.yaml"
+    params.write_text("finetune:\n  hard_negatives: {rounds: 1}\n")
+    results = tmp_path / "results.json"
+    results.write_text('{"best": {"init": "random", "run": "random-0-1"}}')
+    code = main(["--params", str(params), "--quiet", "final", "--results", str(results), "--splits", str(tmp_path),
+                 "--out", str(tmp_path / "m"), "--curves", str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert code == 1 and "give --frames (the frames store) and --labels" in err and "Traceback" not in err
+    assert not (tmp_path / "m").exists()
 
 
 def test_invalid_params_are_listed_together(tmp_path, capsys):
