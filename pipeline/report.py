@@ -424,8 +424,10 @@ def detection_section(entries: list[dict]) -> Section:
 
 
 def radius_order(keys) -> list[str]:
-    """Radius-bin names ("0-8", "8-16", ..., ">32") in order of radius (JSON files sort them as text)."""
-    return sorted(keys, key=lambda k: float(k.lstrip(">").split("-")[0]))
+    """The radius-bin names among ``keys`` in the order of ``metrics.RADIUS_BINS`` (JSON files sort
+    them as text)."""
+    bins, keys = metrics.RADIUS_BINS, set(keys)
+    return [name for name in map(metrics.radius_bin_name, bins[:-1], bins[1:]) if name in keys]
 
 
 def candidates_section(coverage: dict | None) -> Section:
