@@ -9,6 +9,7 @@ stages:
       - pipeline/finetune.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/kernels
       - pipeline/labelers
       - pipeline/maml.py
       - pipeline/metrics.py
@@ -203,6 +204,7 @@ stages:
         - data/splits
         - pipeline/checkpoints.py
         - pipeline/imaging.py
+        - pipeline/kernels
         - pipeline/models
         - pipeline/patchset.py
         - pipeline/plots.py
@@ -241,6 +243,7 @@ stages:
       - data/splits
       - pipeline/checkpoints.py
       - pipeline/imaging.py
+      - pipeline/kernels
       - pipeline/maml.py
       - pipeline/models
       - pipeline/patchset.py
@@ -280,6 +283,7 @@ stages:
       - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/imaging.py
+      - pipeline/kernels
       - pipeline/models
       - pipeline/patchset.py
       - pipeline/pretext
@@ -318,6 +322,7 @@ stages:
       - pipeline/finetune.py
       - pipeline/frames.py
       - pipeline/imaging.py
+      - pipeline/kernels
       - pipeline/labelers
       - pipeline/labels.py
       - pipeline/logs
@@ -358,6 +363,7 @@ stages:
       - pipeline/hard_negatives.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/kernels
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
@@ -439,10 +445,12 @@ stages:
       - pipeline/checkpoints.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/kernels
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/patchset.py
+      - pipeline/pretext
       - pipeline/proposals.py
       - pipeline/proposer.py
       - pipeline/schema.py

@@ -1,5 +1,5 @@
 """Forward + backward time of one separable layer: PyTorch ``SeparableConv`` vs the fused kernel
-(``pipeline.models.fused``), for every channel combination of the detector; and of the pretext
+(``pipeline.kernels.fused``), for every channel combination of the detector; and of the pretext
 tasks' whole ``Decoder`` (c = 32 at 4x4 -> out = 3 or 1 channels at 32x32) vs ``fused.decoder_forward``.
 
     python benchmarks/fused_layer.py                    # 2 threads, batches 64 128 256 512
@@ -26,8 +26,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.models import fused  # noqa: E402
-from pipeline.models.detector import ModelConfig, SeparableConv, fused_layers  # noqa: E402
+from pipeline.kernels import fused  # noqa: E402
+from pipeline.kernels import FusedDecoder, FusedSeparableConv  # noqa: E402
+from pipeline.models.detector import ModelConfig, SeparableConv  # noqa: E402
 from pipeline.pretext.common import Decoder  # noqa: E402
 
 # (cin, cout, side, residual, act) as in the detector (residual layers: act on; the last layer
@@ -36,14 +37,13 @@ COMBOS = [(3, 8, 32, False, True), (8, 16, 32, False, True), (16, 32, 16, False,
           (32, 32, 16, True, True), (32, 32, 8, True, True)]
 
 
-def _step(module: torch.nn.Module, x: torch.Tensor, dy: torch.Tensor, fused_on: bool) -> None:
-    """One forward + backward of ``module`` as training runs it: through the fused kernel inside
-    ``fused_layers`` (what ``pipeline.training.fit`` does on the CPU), else the PyTorch layers."""
+def _step(module: torch.nn.Module, x: torch.Tensor, dy: torch.Tensor) -> None:
+    """One forward + backward of ``module`` (a PyTorch layer, or its fused twin as
+    ``pipeline.training.fit`` swaps it in on the CPU)."""
     for p in module.parameters():
         p.grad = None
     x.grad = None
-    with fused_layers(fused_on):
-        module(x).backward(dy)
+    module(x).backward(dy)
 
 
 def _compare(contestants: dict, repeats: int, steps: int) -> tuple[float, float]:
@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
             cl = torch.channels_last
             x = torch.randn(batch, cin, side, side).contiguous(memory_format=cl).requires_grad_(cin != 3)
             dy = torch.randn(batch, cout, side, side).contiguous(memory_format=cl)
-            contestants = {"torch": functools.partial(_step, layer, x, dy, False),
-                           "fused": functools.partial(_step, layer, x, dy, True)}
+            contestants = {"torch": functools.partial(_step, layer, x, dy),
+                           "fused": functools.partial(_step, FusedSeparableConv(layer), x, dy)}
             t, f = _compare(contestants, args.repeats, args.steps)
             ratios.append(t / f)
             name = f"{cin}->{cout} @{side}" + (" res" if residual else "")
@@ -100,8 +100,8 @@ def main(argv: list[str] | None = None) -> None:
             cl = torch.channels_last
             x = torch.randn(batch, 32, 4, 4).contiguous(memory_format=cl).requires_grad_()
             dy = torch.randn(batch, out, 32, 32).contiguous(memory_format=cl)
-            contestants = {"torch": functools.partial(_step, dec, x, dy, False),
-                           "fused": functools.partial(_step, dec, x, dy, True)}
+            contestants = {"torch": functools.partial(_step, dec, x, dy),
+                           "fused": functools.partial(_step, FusedDecoder(dec), x, dy)}
             t, f = _compare(contestants, args.repeats, args.steps)
             ratios.append(t / f)
             name = f"decoder 32@4->{out}@32"

@@ -16,7 +16,7 @@ Both sides run the identical data path (index into the same uint8 tensor, the ta
 loss), so the ratio measures the model's layers, layout and optimizer. Ours is what
 ``pipeline.training.fit`` runs: the task's model (``pipeline.models.detector``: channels_last,
 in-place residual adds, ReLU after the pools), on the CPU inside ``fused_layers`` (the separable
-layers and the pretext decoder through the fused C++ kernels of ``pipeline.models.fused``), and
+layers and the pretext decoder swapped for their fused C++ twins, ``pipeline.kernels``), and
 ``pipeline.training.make_optimizer`` (fused AdamW). Every number is the median of ``--repeats``
 timed runs of ``--steps`` steps after ``--warmup`` steps, alternating ours / reference so that a
 noisy machine slows both alike. ``--threads`` sets torch's threads for both sides; ``--clock
@@ -65,7 +65,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig  # noqa: E402
-from pipeline.models.detector import fused_layers  # noqa: E402
+from pipeline.kernels import fused_layers  # noqa: E402
 from pipeline.pretext import TASKS  # noqa: E402
 from pipeline.pretext.common import grayscale  # noqa: E402
 from pipeline.training import PatchData, TrainConfig, make_optimizer  # noqa: E402
@@ -208,7 +208,7 @@ def make_step(task, model, data: PatchData, batch: int, device: torch.device, am
         images, labels = data.batch(index)
         if contiguous_input:
             images = images.contiguous()
-        with torch.autocast(device.type, enabled=amp), fused_layers(fused):
+        with torch.autocast(device.type, enabled=amp), fused_layers(model, fused):
             loss, _ = task.loss(model(images), task.targets(images, labels))
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()

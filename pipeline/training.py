@@ -51,7 +51,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import InputError, ParamsError, PipelineError
-from pipeline.models.detector import fused_layers
+from pipeline.kernels import fused_layers
 from pipeline.models.task import Task
 from pipeline.store import atomic_file
 
@@ -84,7 +84,7 @@ class TrainConfig:
     device: str = "auto"  # auto = CUDA when present, else CPU
     amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
     threads: int = 0  # torch CPU threads; 0 = torch's default
-    fused_kernels: bool = True  # CPU: separable layers and decoder through pipeline.models.fused where it builds
+    fused_kernels: bool = True  # CPU: separable layers and decoder swapped for pipeline.kernels' twins where they build
     max_batches_per_epoch: int = 0  # 0 = every batch; caps train and validation batches per epoch
 
     def validate(self) -> list[str]:
@@ -559,7 +559,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     bar = None
     layers = contextlib.ExitStack()
     try:
-        if layers.enter_context(fused_layers(config.fused_kernels and device.type == "cpu")):
+        if layers.enter_context(fused_layers(model, config.fused_kernels and device.type == "cpu")):
             log.debug("%s: separable layers run through the fused CPU kernel", task.name)
         if progress:
             from tqdm import tqdm

@@ -16,8 +16,8 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def fused_ext():
-    """The fused CPU kernels (pipeline.models.fused); their tests skip where they cannot be built."""
-    from pipeline.models import fused
+    """The fused CPU kernels (pipeline.kernels.fused); their tests skip where they cannot be built."""
+    from pipeline.kernels import fused
 
     module = fused.load()
     if module is None:

@@ -269,7 +269,7 @@ def test_dvclive_logs_in_a_git_repository_without_commits(tmp_path, monkeypatch)
 
 
 def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones(tmp_path, monkeypatch):
-    from pipeline.models import fused
+    from pipeline.kernels import fused
 
     if fused.load() is None:
         pytest.skip("the fused CPU kernel cannot be built here (no C++ compiler or ninja)")
@@ -291,8 +291,9 @@ def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones
     for a, b in zip(with_kernel.history, plain.history):
         assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
         assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-4)
-    # Outside fit the model runs its PyTorch layers (MAML's second order needs them).
+    # After fit the model holds its PyTorch layers again (MAML's second order needs them).
     model, _ = run("edge", config, tmp_path / "fused")
+    assert not any(type(m).__name__.startswith("Fused") for m in model.modules())
     calls.clear()
     model(tiny_data(4).images)
     assert not calls

@@ -26,12 +26,11 @@ only the order of floating-point operations differs):
 
 * Activations run in channels_last memory format (no NCHW <-> NHWC copies between layers): on
   the CPU torch's depthwise convs and pools are much faster so.
-* In training on the CPU (``pipeline.training.fit``, ``train.fused_kernels``) each separable
-  layer and the pretext decoder run through the fused C++ kernels of ``pipeline.models.fused``:
-  one per-sample pass over cache-resident data instead of five or six torch kernels (each a
-  memory pass over the batch, and oneDNN convs cost ~50 us per call before any work). Elsewhere
-  (MAML's second order, which the kernels cannot differentiate twice; inference; ONNX export)
-  the PyTorch layers run.
+* In training on the CPU (``pipeline.training.fit``, ``train.fused_kernels``) the loop swaps each
+  separable layer and the pretext decoder for fused C++ twins (``pipeline.kernels``): one
+  per-sample pass over cache-resident data instead of five or six torch kernels (each a memory
+  pass over the batch, and oneDNN convs cost ~50 us per call before any work). This module
+  knows nothing of them.
 * The residual add is in place on the norm's output (whose backward needs its input only) and
   ReLU is in place.
 * The last layer of each stage leaves its ReLU to the stage, which applies it after the max
@@ -57,16 +56,11 @@ than eager on this CPU); splitting the batch over threads that each run one core
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from pipeline.models import fused
 
 NORMS = ("group", "batch")
 
@@ -124,29 +118,6 @@ class ModelConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-_FUSED = contextvars.ContextVar("fused_layers", default=False)
-
-
-@contextlib.contextmanager
-def fused_layers(enabled: bool = True) -> Iterator[bool]:
-    """Inside the block, GroupNorm ``SeparableConv`` layers and the pretext ``Decoder`` on CPU
-    float32 channels_last input run through the fused kernels of ``pipeline.models.fused`` (same
-    function and gradients, one per-sample pass instead of five or six kernels per layer).
-    Yields whether it is on: False where the kernels cannot be built, and the PyTorch layers run.
-    Double backward (MAML's second order) is not supported by the kernels, so only the training
-    loop turns them on; the default is off."""
-    token = _FUSED.set(bool(enabled) and fused.load() is not None)
-    try:
-        yield _FUSED.get()
-    finally:
-        _FUSED.reset(token)
-
-
-def fused_layers_active() -> bool:
-    """Whether the enclosing code runs inside ``fused_layers`` with the kernel built."""
-    return _FUSED.get()
-
-
 def _norm(config: ModelConfig, channels: int) -> nn.Module:
     if config.norm == "group":
         return nn.GroupNorm(config.norm_groups, channels)
@@ -170,11 +141,6 @@ class SeparableConv(nn.Module):
         self.act = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (_FUSED.get() and isinstance(self.norm, nn.GroupNorm) and x.device.type == "cpu"
-                and x.dtype == torch.float32 and x.is_contiguous(memory_format=torch.channels_last)):
-            return fused.separable_forward(x, self.depthwise.weight, self.pointwise.weight, self.norm.weight,
-                                           self.norm.bias, self.norm.num_groups, self.norm.eps, self.residual,
-                                           self.act)
         y = self.norm(self.pointwise(self.depthwise(x)))
         if self.residual:
             y = y.add_(x)  # in place: the norm's backward needs its input, not its output

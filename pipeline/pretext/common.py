@@ -5,8 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pipeline.models import fused
-from pipeline.models.detector import FeatureExtractor, fused_layers_active
+from pipeline.models.detector import FeatureExtractor
 
 # ITU-R BT.601 luma, the weights of cv2.COLOR_RGB2GRAY.
 GRAY_WEIGHTS = (0.299, 0.587, 0.114)
@@ -40,10 +39,6 @@ class Decoder(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        if (fused_layers_active() and features.device.type == "cpu" and features.dtype == torch.float32
-                and features.is_contiguous(memory_format=torch.channels_last)):
-            convs = self.net[0::2]  # the four convolutions between the ReLUs
-            return fused.decoder_forward(features, [c.weight for c in convs], [c.bias for c in convs])
         return self.net(features)
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from fused_checks import assert_close_scaled, assert_matches_reference, assert_same_across_runs_and_threads
 
-from pipeline.models import fused
+from pipeline.kernels import fused
 from pipeline.pretext.common import Decoder
 
 CL = torch.channels_last

@@ -1,5 +1,6 @@
-"""Fused CPU kernels for one separable layer (``pipeline.models.detector.SeparableConv``) and for the
-pretext tasks' decoder (``pipeline.pretext.common.Decoder``).
+"""The fused kernels themselves: building the extension and the two differentiable functions, one
+separable layer (``pipeline.models.detector.SeparableConv``) and the pretext tasks' decoder
+(``pipeline.pretext.common.Decoder``).
 
 The PyTorch layer runs four to six kernels over tiny per-sample maps (16x16x32 floats = 32 KB),
 so on the CPU it is dominated by memory passes and per-call overhead. The C++ extension in
@@ -13,7 +14,8 @@ summed in order).
 The extension is compiled on first use (``torch.utils.cpp_extension.load``, into a folder of
 torch's extension cache named by the sources, flags, torch, Python and CPU). If
 that is impossible (no compiler or ninja, any build error) ``load()`` returns None and logs one
-warning, and callers use the PyTorch layer instead. ``SSL_BALL_NO_FUSED=1`` disables it.
+warning, and callers use the PyTorch layer instead. ``SSL_BALL_NO_FUSED=1`` disables it. The
+first build says so on the log (INFO, which the CLI shows) and how long it took.
 """
 
 from __future__ import annotations
@@ -221,7 +223,7 @@ def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise
     if residual and cin != cout:
         raise ValueError("residual: needs as many input as output channels")
     if load() is None:
-        raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.models.fused)")
+        raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.kernels.fused)")
     return _SeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm_weight, norm_bias, int(groups),
                                     float(eps), bool(residual), bool(act))
 
@@ -281,6 +283,6 @@ def decoder_forward(x: torch.Tensor, weights: list[torch.Tensor] | tuple[torch.T
         if tuple(t.shape) != (n,):
             raise ValueError(f"biases[{i}]: expected shape {(n,)}, got {tuple(t.shape)}")
     if load() is None:
-        raise RuntimeError("fused decoder kernel unavailable (see the warning logged by pipeline.models.fused)")
+        raise RuntimeError("fused decoder kernel unavailable (see the warning logged by pipeline.kernels.fused)")
     return _DecoderFunction.apply(x, weights[0], biases[0], weights[1], biases[1], weights[2], biases[2],
                                   weights[3], biases[3])

@@ -9,7 +9,7 @@ import pytest
 import torch
 from fused_checks import assert_close_scaled, assert_matches_reference, assert_same_across_runs_and_threads
 
-from pipeline.models import fused
+from pipeline.kernels import fused
 from pipeline.models.detector import ModelConfig, SeparableConv
 
 CL = torch.channels_last
@@ -175,7 +175,7 @@ def test_a_build_lock_left_by_a_killed_build_does_not_hang_the_next_run(fused_ex
 
     build_dir = fused._build_dir()
     (build_dir / "lock").touch()
-    code = "from pipeline.models import fused; assert fused.load() is not None; print('loaded')"
+    code = "from pipeline.kernels import fused; assert fused.load() is not None; print('loaded')"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "loaded" in done.stdout, done.stderr[-2000:]
     assert not (build_dir / "lock").exists()
