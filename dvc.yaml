@@ -4,6 +4,7 @@ stages:
     desc: Every setting of params.yaml checked (types, ranges, names, unknown sections) before any stage works
     cmd: python -m pipeline check-params --out reports/params/check.json
     deps:
+      - pipeline/bookkeeping.py
       - pipeline/check.py
       - pipeline/checkpoints.py
       - pipeline/finetune.py
@@ -202,6 +203,7 @@ stages:
       deps:
         - reports/params/check.json
         - data/splits
+        - pipeline/bookkeeping.py
         - pipeline/checkpoints.py
         - pipeline/imaging.py
         - pipeline/kernels
@@ -241,6 +243,7 @@ stages:
     deps:
       - reports/params/check.json
       - data/splits
+      - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
       - pipeline/imaging.py
       - pipeline/kernels
@@ -280,6 +283,7 @@ stages:
       - reports/params/check.json
       - data/splits
       - models/pretext
+      - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/imaging.py
@@ -317,6 +321,7 @@ stages:
       - data/splits
       - models/finetuned
       - pipeline/annotations
+      - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
       - pipeline/evaluate.py
       - pipeline/finetune.py
@@ -358,6 +363,7 @@ stages:
       - data/labels/refined
       - models/pretext
       - models/proposer.pt
+      - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
       - pipeline/finetune.py
       - pipeline/hard_negatives.py
@@ -442,6 +448,7 @@ stages:
       - data/frames
       - data/labels/refined
       - data/splits
+      - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
       - pipeline/imaging.py
       - pipeline/inference.py

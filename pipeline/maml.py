@@ -75,21 +75,10 @@ from pipeline.models import (
 )
 from pipeline.models.task import Task
 from pipeline.patchset import read_patches
-from pipeline.store import atomic_file, write_json
+from pipeline.store import write_json
 from pipeline.study import load_splits
-from pipeline.training import (
-    STATE_FORMAT,
-    STATE_VERSION,
-    PatchData,
-    _cpu_copy,
-    _Live,
-    _load_state,
-    _threads,
-    epoch_rng,
-    seed_everything,
-    select_device,
-    write_history_csv,
-)
+from pipeline.bookkeeping import Best, RunBook, cpu_copy, torch_threads
+from pipeline.training import PatchData, epoch_rng, seed_everything, select_device
 
 log = logging.getLogger(__name__)
 
@@ -457,31 +446,19 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
     task_names = sorted(train_tasks)
     episodes = _val_episodes(val_tasks, params)
     optimizer = torch.optim.Adam(model.parameters(), lr=params.outer_lr)
-    fingerprint = _fingerprint(params, {"tasks": {n: len(d) for n, d in sorted(train_tasks.items())},
-                                        **(fingerprint_extra or {})})
-    state_path = Path(state_path) if state_path else None
+    book = RunBook("maml", _fingerprint(params, {"tasks": {n: len(d) for n, d in sorted(train_tasks.items())},
+                                                 **(fingerprint_extra or {})}),
+                   state_path, metrics_csv=metrics_csv, csv_columns=CSV_COLUMNS, live_dir=live_dir, kind="maml")
+    best = Best(weights=cpu_copy(model.state_dict()))
+    start = 0
+    state = book.resume(resume)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        start = state["iteration"]
+        best = Best(state["best_val"], state["best_iteration"], state["best_model"])
 
-    start, history, best_val, best_iteration = 0, [], math.inf, 0
-    best_state = _cpu_copy(model.state_dict())
-    if resume and state_path is not None and state_path.is_file():
-        state = _load_state(state_path)
-        if state.get("fingerprint") != fingerprint:
-            log.warning("%s was saved with other settings: not resuming, meta-training afresh", state_path)
-        else:
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            start, history = state["iteration"], state["history"]
-            best_val, best_iteration, best_state = state["best_val"], state["best_iteration"], state["best_model"]
-            log.info("resuming maml from iteration %d (%s)", start, state_path)
-    first = start
-
-    live = _Live(Path(live_dir) if live_dir else None, history)
-    bar = None
-    try:
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=params.meta_iterations, initial=start, desc="maml", unit="it", dynamic_ncols=True)
+    with book.running(params.meta_iterations, start, "it", progress):
         for it in range(start + 1, params.meta_iterations + 1):
             rng = epoch_rng(params.seed, it)
             batch = rng.choice(len(task_names), params.meta_batch, replace=params.meta_batch > len(task_names))
@@ -507,41 +484,20 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
             last = it == params.meta_iterations
             if episodes and params.val_every and (it % params.val_every == 0 or last):
                 row["val_pre"], row["val_post"] = validate_tasks(model, task, names, val_tasks, episodes, params)
-                if row["val_post"] < best_val:
-                    best_val, best_iteration = row["val_post"], it
-                    best_state = _cpu_copy(model.state_dict())
-            history.append(row)
-            if state_path is not None and (last or (params.checkpoint_every and it % params.checkpoint_every == 0)):
-                _save_meta_state(state_path, fingerprint, model, optimizer, it, history, best_val, best_iteration,
-                                 best_state)
-            if metrics_csv is not None:
-                write_history_csv(metrics_csv, history, CSV_COLUMNS)
-            live.log(row)
-            if bar is not None:
-                bar.update()
-                bar.set_postfix(pre=f"{row['pre_query_loss']:.3f}", post=f"{row['post_query_loss']:.3f}")
+                best.offer(row["val_post"], it, model)
+            book.record(row)
+            if last or (params.checkpoint_every and it % params.checkpoint_every == 0):
+                book.save(model, optimizer=optimizer.state_dict(), iteration=it, best_val=best.value,
+                          best_iteration=best.index, best_model=best.weights)
+            book.advance(pre=f"{row['pre_query_loss']:.3f}", post=f"{row['post_query_loss']:.3f}")
             if on_iteration_end is not None:
                 on_iteration_end(row)
-    finally:
-        if bar is not None:
-            bar.close()
-        live.close()
-    if metrics_csv is not None and not Path(metrics_csv).is_file():
-        write_history_csv(metrics_csv, history, CSV_COLUMNS)
-    if not episodes or not math.isfinite(best_val):
-        best_iteration, best_state = len(history), _cpu_copy(model.state_dict())
-    model.load_state_dict(best_state)
-    return MetaResult(history, best_iteration, best_val if math.isfinite(best_val) else math.nan,
-                      len(history) - first, state_path, time.perf_counter() - started)
-
-
-def _save_meta_state(path: Path, fingerprint, model, optimizer, iteration, history, best_val, best_iteration,
-                     best_state) -> None:
-    state = {"format": STATE_FORMAT, "version": STATE_VERSION, "kind": "maml", "fingerprint": fingerprint,
-             "model": _cpu_copy(model.state_dict()), "optimizer": optimizer.state_dict(), "iteration": iteration,
-             "history": history, "best_val": best_val, "best_iteration": best_iteration, "best_model": best_state}
-    with atomic_file(path) as f:
-        torch.save(state, f)
+    history = book.history
+    if not episodes or not math.isfinite(best.value):
+        best = Best(math.inf, len(history), cpu_copy(model.state_dict()))
+    model.load_state_dict(best.weights)
+    return MetaResult(history, best.index, best.value if math.isfinite(best.value) else math.nan,
+                      len(history) - start, book.state_path, time.perf_counter() - started)
 
 
 # --------------------------------------------------------------------------------------------
@@ -639,7 +595,7 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
     for t in tasks:
         log.info("maml task %s (%s): patches %s, balls %s", t.name, t.role, t.patches, t.balls)
 
-    with _threads(params.threads):
+    with torch_threads(params.threads):
         model, init = build_detector(params, data.size)
         meta = meta_train(model, train_tasks, val_tasks, params, state_path=state_path, metrics_csv=metrics_csv,
                           live_dir=live_dir, resume=resume, progress=progress,
@@ -817,7 +773,7 @@ def adapt(init: str | Path, source: str | Path, out_checkpoint: str | Path, *, c
                             f"({len(pool)} patches, {shots} shots)")
     task = DetectionTask(reg_weight)
     dev = select_device(device)
-    with _threads(threads):
+    with torch_threads(threads):
         seed_everything(seed)
         model = BallDetector(checkpoint.config)
         report = load_into_detector(model, checkpoint)

@@ -20,26 +20,16 @@ What the loop guarantees:
 * Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, lr; no wall-clock time, so a re-run writes the same file), written
   atomically, and the same values through dvclive (``plots/metrics/*.tsv`` + ``metrics.json``).
 
-dvclive and resuming: ``Live(resume=True)`` continues from the step in its own ``metrics.json``
-and appends to its TSVs, so a crash between dvclive's write and the checkpoint's leaves
-duplicated or missing rows. The loop therefore never uses dvclive's resume: the history lives in
-the checkpoint, and a resumed run starts a fresh ``Live`` (which clears its folder) and replays
-that history first. dvclive is used with ``save_dvc_exp=False, dvcyaml=None``: it writes
-nothing outside its folder, needs no Git repository and never touches ``dvc.yaml``.
+The state, resume, fingerprint, history, dvclive and progress bar are ``pipeline.bookkeeping``'s,
+the same for MAML's meta-training.
 """
 
 from __future__ import annotations
 
-import contextlib
-import csv
 import dataclasses
-import io
-import json
 import logging
 import math
 import random
-import time
-import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,10 +40,10 @@ import pandas as pd
 import torch
 from torch import nn
 
+from pipeline.bookkeeping import Best, RunBook, cpu_copy, rng_states, set_rng_states, torch_threads
 from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.kernels import fused_layers
 from pipeline.models.task import Task
-from pipeline.store import atomic_file
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +51,6 @@ SCHEDULES = ("cosine", "constant")
 DEVICES = ("auto", "cpu", "cuda")
 KEEP = ("best", "last")
 BUDGET_EPOCHS = 20  # with train.steps: passes over small data are grouped into about this many epochs
-STATE_FORMAT = "ssl-ball-train-state"
-STATE_VERSION = 1
 # Settings a resumed run may change: they do not change the maths on the CPU.
 _RESUMABLE_CHANGES = ("device", "threads", "early_stopping", "keep")
 
@@ -306,8 +294,22 @@ def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
 _TORCH_VERSION = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2])
 
 
+
+def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
+    """Multiplier of ``config.lr`` at optimizer step ``step``: linear warmup, then cosine to 0 or flat."""
+    epochs = config.run_epochs(steps_per_epoch)
+    warmup = min(config.warmup_epochs, epochs) * steps_per_epoch
+    if step < warmup:
+        return (step + 1) / warmup
+    if config.schedule == "constant":
+        return 1.0
+    total = epochs * steps_per_epoch
+    progress = min(1.0, (step - warmup) / max(1.0, total - warmup))
+    return 0.5 * (1 + math.cos(math.pi * progress))
+
+
 # --------------------------------------------------------------------------------------------
-# Results and the training state
+# The loop
 
 
 @dataclass
@@ -329,143 +331,11 @@ class FitResult:
         return {}
 
 
-def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.detach().to("cpu", copy=True) for k, v in state.items()}
-
-
-def _rng_states() -> dict:
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    states = {
-        "python": random.getstate(),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def _set_rng_states(states: dict) -> None:
-    version, internal, gauss = states["python"]
-    random.setstate((version, tuple(internal), gauss))
-    n = states["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
 def _fingerprint(task: Task, config: TrainConfig) -> dict:
+    """What a resumed run must share with the saved one: the task, its settings and the maths-relevant training settings."""
     settings = {k: v for k, v in asdict(config).items() if k not in _RESUMABLE_CHANGES}
     params = {k: v for k, v in vars(task).items() if isinstance(v, (int, float, str, bool))}
     return {"task": task.name, "task_params": params, "train": settings}
-
-
-def _load_state(path: Path) -> dict:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many types for damaged files
-        raise InputError(path, f"unreadable training state ({type(e).__name__}: {e}); "
-                               "delete it to start afresh") from None
-    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-        raise InputError(path, "not a training state of this pipeline")
-    if state.get("version") != STATE_VERSION:
-        raise InputError(path, f"training state version {state.get('version')!r}; this code reads {STATE_VERSION}")
-    return state
-
-
-def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
-    """Multiplier of ``config.lr`` at optimizer step ``step``: linear warmup, then cosine to 0 or flat."""
-    epochs = config.run_epochs(steps_per_epoch)
-    warmup = min(config.warmup_epochs, epochs) * steps_per_epoch
-    if step < warmup:
-        return (step + 1) / warmup
-    if config.schedule == "constant":
-        return 1.0
-    total = epochs * steps_per_epoch
-    progress = min(1.0, (step - warmup) / max(1.0, total - warmup))
-    return 0.5 * (1 + math.cos(math.pi * progress))
-
-
-# --------------------------------------------------------------------------------------------
-# Metrics output
-
-
-def _columns(history: list[dict]) -> list[str]:
-    first = ["epoch", "train_loss", "val_loss"]
-    last = ["lr"]
-    middle = sorted({k for row in history for k in row} - set(first) - set(last))
-    return first + middle + last
-
-
-def write_history_csv(path: str | Path, history: list[dict], columns: list[str] | None = None) -> None:
-    """The whole history as CSV, atomically (a crash never leaves a truncated file).
-
-    ``columns``: the header in this order (default: the training loop's epoch, train_loss,
-    val_loss, ..., lr); a row without a column's value leaves its cell empty."""
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, columns or _columns(history), lineterminator="\n", extrasaction="ignore")
-    writer.writeheader()
-    for row in history:
-        writer.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in row.items()})
-    with atomic_file(path, "w") as f:
-        f.write(buf.getvalue())
-
-
-class _Live:
-    """dvclive, started fresh and fed the history so far (see the module docstring), or nothing."""
-
-    def __init__(self, directory: Path | None, history: list[dict]):
-        self.live = None
-        if directory is None:
-            return
-        from dvclive import Live
-
-        logging.getLogger("dvclive").setLevel(logging.WARNING)
-        try:
-            self.live = Live(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
-        except Exception as exc:  # noqa: BLE001 - e.g. scmrepo's SCMError in a Git repo without commits
-            warnings.warn(f"dvclive could not look at the Git / DVC repository ({type(exc).__name__}: {exc}); "
-                          "logging without it", stacklevel=2)
-
-            class RepoFreeLive(Live):
-                """dvclive without its Git / DVC lookups, which serve only experiments (off here):
-                the same files."""
-
-                def _init_dvc(self):
-                    pass
-
-            self.live = RepoFreeLive(str(directory), save_dvc_exp=False, dvcyaml=None, report=None)
-        for row in history:
-            self.log(row)
-
-    def log(self, row: dict) -> None:
-        if self.live is None:
-            return
-        for k, v in row.items():
-            if k != "epoch" and isinstance(v, (int, float)):
-                self.live.log_metric(k, v)
-        self.live.next_step()
-
-    def close(self) -> None:
-        if self.live is not None:
-            self.live.end()
-
-
-# --------------------------------------------------------------------------------------------
-# The loop
-
-
-@contextlib.contextmanager
-def _threads(n: int):
-    before = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _mean(totals: dict[str, float], count: int) -> dict[str, float]:
@@ -500,6 +370,60 @@ def evaluate(task: Task, model: nn.Module, data: PatchData | FrameData, config: 
     return _mean(totals, count)
 
 
+@dataclass
+class _Optimization:
+    """Optimizer, LR schedule and AMP scaler of one run: what one step and the saved state need."""
+
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+
+    def state(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict()}
+
+    def load(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+
+    @property
+    def lr(self) -> float:
+        return self.optimizer.param_groups[0]["lr"]
+
+    def step(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+
+
+def _train_epoch(task: Task, model: nn.Module, train: PatchData | FrameData, config: TrainConfig, epoch: int,
+                 opt: _Optimization, amp: bool, book: RunBook) -> tuple[dict[str, float], float]:
+    """One epoch of optimizer steps (1-based ``epoch``): (mean training metrics, the LR of its last step)."""
+    model.train()
+    batches = _epoch_batches(task, train, config, epoch - 1)
+    generator = epoch_generator(config.seed, epoch - 1)
+    totals: dict[str, float] = {}
+    count = 0
+    lr = opt.lr
+    for i, index in enumerate(batches, 1):
+        lr = opt.lr
+        images, labels = train.batch(index)
+        images, labels = task.augment(images, labels, generator)
+        with torch.autocast(train.device.type, enabled=amp):
+            loss, metrics = task.loss(model(images), task.targets(images, labels))
+        if not math.isfinite(metrics["loss"]):
+            raise _nonfinite("training", epoch, i, len(batches), metrics["loss"], lr)
+        opt.step(loss)
+        for k, v in metrics.items():
+            totals[k] = totals.get(k, 0.0) + v * len(index)
+        count += len(index)
+        book.advance(epoch=epoch, loss=f"{metrics['loss']:.4f}")
+    return _mean(totals, count), lr
+
+
 def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchData | FrameData, config: TrainConfig, *,
         state_path: str | Path, metrics_csv: str | Path | None = None, live_dir: str | Path | None = None,
         resume: bool = False, progress: bool = True,
@@ -514,127 +438,67 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     Returns with the best epoch's weights loaded into ``model``. The caller seeds the model's
     initialisation (``seed_everything(config.seed)`` before ``task.build``).
     """
+    # Settings, device, data.
     config.checked()
-    state_path = Path(state_path)
     device = select_device(config.device)
     amp = config.amp and device.type == "cuda"
     if len(train) == 0 or len(val) == 0:
         raise PipelineError(f"training needs data in both splits; got {len(train)} train, {len(val)} val")
     train, val = train.to(device), val.to(device)
     model.to(device)
-    fingerprint = _fingerprint(task, config)
 
+    # The budget and the optimization.
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))
     epochs = config.run_epochs(steps_per_epoch)
     optimizer = make_optimizer(model, config)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config))
-    scaler = torch.amp.GradScaler(device.type, enabled=amp)
+    opt = _Optimization(optimizer,
+                        torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config)),
+                        torch.amp.GradScaler(device.type, enabled=amp))
 
-    start_epoch, best_val, best_epoch, bad_epochs, history = 0, math.inf, 0, 0, []
-    best_state = _cpu_copy(model.state_dict())
-    stopped = False
-    if resume and state_path.is_file():
-        state = _load_state(state_path)
-        if state["fingerprint"] != json.loads(json.dumps(fingerprint)):
-            # Not this run any more: continuing would mix two settings' maths. Start afresh.
-            log.warning("%s was saved with other settings (%s, now %s): not resuming, training afresh",
-                        state_path, state["fingerprint"], fingerprint)
-            state = None
-    else:
-        state = None
-        if resume:
-            log.debug("no training state at %s: starting afresh", state_path)
+    # Bookkeeping: continue from the saved state when it is this run's.
+    book = RunBook(f"train {task.name}", _fingerprint(task, config), state_path, metrics_csv=metrics_csv,
+                   live_dir=live_dir)
+    best = Best(weights=cpu_copy(model.state_dict()))
+    epoch, bad_epochs, stopped = 0, 0, False
+    state = book.resume(resume)
     if state is not None:
         model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
-        _set_rng_states(state["rng"])
-        start_epoch, best_val, best_epoch = state["epoch"], state["best_val_loss"], state["best_epoch"]
-        bad_epochs, history, stopped = state["bad_epochs"], state["history"], state["stopped"]
-        best_state = state["best_model"]
-        log.info("resuming %s from epoch %d (%s)", task.name, start_epoch, state_path)
+        opt.load(state)
+        set_rng_states(state["rng"])
+        epoch, bad_epochs, stopped = state["epoch"], state["bad_epochs"], state["stopped"]
+        best = Best(state["best_val_loss"], state["best_epoch"], state["best_model"])
 
-    live = _Live(Path(live_dir) if live_dir else None, history)
-    bar = None
-    layers = contextlib.ExitStack()
-    try:
-        if layers.enter_context(fused_layers(model, config.fused_kernels and device.type == "cpu")):
-            log.debug("%s: separable layers run through the fused CPU kernel", task.name)
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=epochs * steps_per_epoch, initial=start_epoch * steps_per_epoch,
-                       desc=f"train {task.name}", unit="batch", dynamic_ncols=True)
-        epoch = start_epoch
+    # Epochs: train, validate, keep the best, save the state.
+    with book.running(epochs * steps_per_epoch, epoch * steps_per_epoch, "batch", progress), \
+            torch_threads(config.threads), fused_layers(model, config.fused_kernels and device.type == "cpu"):
         while epoch < epochs and not stopped:
             epoch += 1
-            started = time.perf_counter()
-            model.train()
-            batches = _epoch_batches(task, train, config, epoch - 1)
-            generator = epoch_generator(config.seed, epoch - 1)
-            totals: dict[str, float] = {}
-            count = 0
-            lr = optimizer.param_groups[0]["lr"]
-            for i, index in enumerate(batches, 1):
-                lr = optimizer.param_groups[0]["lr"]
-                images, labels = train.batch(index)
-                images, labels = task.augment(images, labels, generator)
-                with torch.autocast(device.type, enabled=amp):
-                    loss, metrics = task.loss(model(images), task.targets(images, labels))
-                if not math.isfinite(metrics["loss"]):
-                    raise _nonfinite("training", epoch, i, len(batches), metrics["loss"], lr)
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-                scheduler.step()
-                for k, v in metrics.items():
-                    totals[k] = totals.get(k, 0.0) + v * len(index)
-                count += len(index)
-                if bar is not None:
-                    bar.update()
-                    bar.set_postfix(epoch=epoch, loss=f"{metrics['loss']:.4f}", refresh=False)
-            train_metrics = _mean(totals, count)
+            train_metrics, lr = _train_epoch(task, model, train, config, epoch, opt, amp, book)
             val_metrics = evaluate(task, model, val, config, epoch=epoch, amp=amp)
             row = {"epoch": epoch, "train_loss": train_metrics.pop("loss"), "val_loss": val_metrics.pop("loss")}
             row.update({f"train_{k}": v for k, v in train_metrics.items()})
             row.update({f"val_{k}": v for k, v in val_metrics.items()})
             row["lr"] = lr  # no wall-clock time in the history: a re-run must write the same file
-            history.append(row)
-            if row["val_loss"] < best_val:
-                best_val, best_epoch, bad_epochs = row["val_loss"], epoch, 0
-                best_state = _cpu_copy(model.state_dict())
-            else:
-                bad_epochs += 1
+            bad_epochs = 0 if best.offer(row["val_loss"], epoch, model) else bad_epochs + 1
             stopped = bool(config.early_stopping) and bad_epochs >= config.early_stopping
-            _save_state(state_path, fingerprint=fingerprint, model=model, optimizer=optimizer, scheduler=scheduler,
-                        scaler=scaler, epoch=epoch, best_val=best_val, best_epoch=best_epoch, bad_epochs=bad_epochs,
-                        history=history, best_state=best_state, stopped=stopped)
-            if metrics_csv is not None:
-                write_history_csv(metrics_csv, history)
-            live.log(row)
-            if bar is not None:
-                bar.set_postfix(epoch=epoch, train=f"{row['train_loss']:.4f}", val=f"{row['val_loss']:.4f}")
-            log.debug("%s epoch %d: train %.5f val %.5f (%.1f s)", task.name, epoch, row["train_loss"],
-                     row["val_loss"], time.perf_counter() - started)
+            book.record(row)
+            book.save(model, **opt.state(), rng=rng_states(), epoch=epoch, best_val_loss=best.value,
+                      best_epoch=best.index, bad_epochs=bad_epochs, best_model=best.weights, stopped=stopped)
+            book.show(epoch=epoch, train=f"{row['train_loss']:.4f}", val=f"{row['val_loss']:.4f}")
+            log.debug("%s epoch %d: train %.5f val %.5f", task.name, epoch, row["train_loss"], row["val_loss"])
             if stopped:
-                log.info("%s: early stop after epoch %d (best %d)", task.name, epoch, best_epoch)
+                log.info("%s: early stop after epoch %d (best %d)", task.name, epoch, best.index)
             if on_epoch_end is not None:
                 on_epoch_end(row)
-    finally:
-        layers.close()
-        if bar is not None:
-            bar.close()
-        live.close()
-    if metrics_csv is not None and (not history or not Path(metrics_csv).is_file()):
-        write_history_csv(metrics_csv, history)
+
+    # The weights to return: the best epoch's, or the last one's.
+    history = book.history
     if config.keep == "last" and history:
-        best_epoch, best_val, best_state = history[-1]["epoch"], history[-1]["val_loss"], _cpu_copy(model.state_dict())
-    model.load_state_dict(best_state)
-    return FitResult(best_epoch=best_epoch, best_val_loss=best_val, epochs_run=len(history),
+        best = Best(history[-1]["val_loss"], history[-1]["epoch"], cpu_copy(model.state_dict()))
+    model.load_state_dict(best.weights)
+    return FitResult(best_epoch=best.index, best_val_loss=best.value, epochs_run=len(history),
                      steps_run=len(history) * steps_per_epoch, stopped_early=stopped,
-                     history=history, state_path=state_path, best_state=best_state)
+                     history=history, state_path=book.state_path, best_state=best.weights)
 
 
 def _epoch_batches(task: Task, data: PatchData, config: TrainConfig, epoch: int) -> list[np.ndarray]:
@@ -649,16 +513,3 @@ def _epoch_batches(task: Task, data: PatchData, config: TrainConfig, epoch: int)
     if config.max_batches_per_epoch:
         batches = batches[:config.max_batches_per_epoch]
     return batches
-
-
-def _save_state(path: Path, *, fingerprint, model, optimizer, scheduler, scaler, epoch, best_val, best_epoch,
-                bad_epochs, history, best_state, stopped) -> None:
-    state = {
-        "format": STATE_FORMAT, "version": STATE_VERSION, "fingerprint": json.loads(json.dumps(fingerprint)),
-        "model": _cpu_copy(model.state_dict()), "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(), "rng": _rng_states(),
-        "epoch": epoch, "best_val_loss": best_val, "best_epoch": best_epoch, "bad_epochs": bad_epochs,
-        "history": history, "best_model": best_state, "stopped": stopped,
-    }
-    with atomic_file(path) as f:
-        torch.save(state, f)

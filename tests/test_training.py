@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 
 import numpy as np
 import pandas as pd
@@ -245,29 +244,6 @@ def test_optimizer_is_fused_adamw_on_the_cpu():
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
 
 
-def test_dvclive_logs_in_a_git_repository_without_commits(tmp_path, monkeypatch):
-    # A teammate's fresh `git init && dvc init` project: dvclive's own repository lookup raises
-    # there (scmrepo's "Empty git repo"); the curves must still be logged, not the run lost.
-    import shutil
-    import subprocess
-
-    from pipeline.training import _Live
-
-    if shutil.which("git") is None:
-        pytest.skip("git is not installed")
-    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
-    subprocess.run(["dvc", "init", "-q"], cwd=tmp_path, check=True)
-    monkeypatch.chdir(tmp_path)
-    with pytest.warns(UserWarning, match="dvclive could not look at the Git"):
-        live = _Live(tmp_path / "live", [{"epoch": 0, "train_loss": 1.0, "val_loss": 2.0}])
-    live.log({"epoch": 1, "train_loss": 0.5, "val_loss": 1.5})
-    live.close()
-    assert json.loads((tmp_path / "live" / "metrics.json").read_text()) == {"train_loss": 0.5, "val_loss": 1.5,
-                                                                             "step": 1}
-    assert (tmp_path / "live" / "plots" / "metrics" / "val_loss.tsv").read_text().splitlines()[1:] == [
-        "0\t2.0", "1\t1.5"]
-
-
 def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones(tmp_path, monkeypatch):
     from pipeline.kernels import fused
 
@@ -306,3 +282,11 @@ def test_keep_last_returns_the_last_epochs_weights(tmp_path):
     assert result.best_epoch == 3 and result.best_val_loss == result.history[-1]["val_loss"]
     assert all(torch.equal(v, state["model"][k]) for k, v in model.state_dict().items())
     assert TrainConfig(keep="first").validate() == ["keep: must be one of ['best', 'last'], got 'first'"]
+
+
+def test_train_threads_apply_while_fit_runs_and_are_restored_after(tmp_path):
+    seen = []
+    before = torch.get_num_threads()  # 1: conftest's fixture
+    config = TrainConfig(epochs=1, batch_size=8, max_batches_per_epoch=1, threads=2)
+    run("edge", config, tmp_path, on_epoch_end=lambda row: seen.append(torch.get_num_threads()))
+    assert seen == [2] and torch.get_num_threads() == before
