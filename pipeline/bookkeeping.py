@@ -179,10 +179,11 @@ class RunBook:
     per epoch / iteration, ``book.save(...)`` where the state is to be kept. On leaving the block
     the bar and dvclive close, and the CSV exists even when no row was recorded."""
 
-    def __init__(self, name: str, fingerprint: dict, state_path: str | Path | None, *,
+    def __init__(self, name: str, fingerprint: dict, state_path: str | Path | None, *, row: str = "epoch",
                  metrics_csv: str | Path | None = None, csv_columns: list[str] | None = None,
                  live_dir: str | Path | None = None, kind: str | None = None):
         self.name = name
+        self.row = row  # what one row of the history is: epoch, iteration
         self.fingerprint = json.loads(json.dumps(fingerprint))  # as it reads back from the state
         self.state_path = Path(state_path) if state_path else None
         self.metrics_csv = Path(metrics_csv) if metrics_csv else None
@@ -208,18 +209,19 @@ class RunBook:
                         self.state_path, state.get("fingerprint"), self.fingerprint, self.name)
             return None
         self.history = state["history"]
-        log.info("resuming %s from %s (%d rows of history)", self.name, self.state_path, len(self.history))
+        log.info("resuming %s from %s %d (%s)", self.name, self.row, len(self.history), self.state_path)
         return state
 
     @contextlib.contextmanager
-    def running(self, total: int, done: int, unit: str, progress: bool) -> Iterator[RunBook]:
-        """dvclive (fed the history so far) and, with ``progress``, a bar of ``total`` ``unit``s."""
+    def running(self, total: int, done: int, unit: str, progress: bool, desc: str | None = None) -> Iterator[RunBook]:
+        """dvclive (fed the history so far) and, with ``progress``, a bar of ``total`` ``unit``s
+        labelled ``desc`` (default: the run's name)."""
         self._live = Live(self.live_dir, self.history)
         try:
             if progress:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=total, initial=done, desc=self.name, unit=unit, dynamic_ncols=True)
+                self._bar = tqdm(total=total, initial=done, desc=desc or self.name, unit=unit, dynamic_ncols=True)
             yield self
         finally:
             if self._bar is not None:

@@ -19,8 +19,7 @@ from pipeline.params import DEFAULT_PARAMS, stage_config
 def _simulate(args: argparse.Namespace) -> None:
     from pipeline.simulate import SimulateConfig, simulate
 
-    config = stage_config(SimulateConfig, args.params, "simulate", {"seed": args.seed, "logs": args.logs,
-                                                                   "frames_per_log": args.frames_per_log})
+    config = stage_config(SimulateConfig, args.params, "simulate")
     result = simulate(Path(args.out), Path(args.truth), config, progress=not args.quiet)
     print(result.summary())
 
@@ -29,8 +28,7 @@ def _extract(args: argparse.Namespace) -> None:
     from pipeline.extract import extract
     from pipeline.frames import ExtractConfig
 
-    config = stage_config(ExtractConfig, args.params, "extract", {"every_nth": args.every_nth, "codec": args.codec,
-                                                                 "workers": args.workers})
+    config = stage_config(ExtractConfig, args.params, "extract", {"every_nth": args.every_nth})
     inputs = [Path(p) for p in (args.input or [config.input])]
     result = extract(inputs, Path(args.out), config, Path(args.png) if args.png else None, progress=not args.quiet)
     for r in result.reports:
@@ -59,7 +57,7 @@ def _patches(args: argparse.Namespace) -> None:
     from pipeline.patches import patches_stage
     from pipeline.patchset import PatchesConfig
 
-    config = stage_config(PatchesConfig, args.params, "patches", {"seed": args.seed})
+    config = stage_config(PatchesConfig, args.params, "patches")
     result = patches_stage(Path(args.frames), Path(args.labels), Path(args.out), config, progress=not args.quiet)
     print(result.summary())
 
@@ -213,8 +211,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 def _maml(args: argparse.Namespace) -> None:
     from pipeline.maml import load_config, maml_stage
 
-    params = load_config(args.params, {"meta_iterations": args.iterations, "seed": args.seed,
-                                       "device": args.device, "init": args.init})
+    params = load_config(args.params, {"device": args.device})
     result = maml_stage(Path(args.splits), Path(args.out), Path(args.metrics), Path(args.figure), params,
                         report_json=Path(args.report) if args.report else None, resume=args.resume,
                         progress=not args.quiet, live_dir=Path(args.live) if args.live else None)
@@ -283,7 +280,7 @@ def _detect(args: argparse.Namespace) -> None:
 def _export(args: argparse.Namespace) -> None:
     from pipeline.export import ExportConfig, export
 
-    config = stage_config(ExportConfig, args.params, "export", {"opset": args.opset})
+    config = stage_config(ExportConfig, args.params, "export")
     result = export(Path(args.results), Path(args.out), Path(args.card), config,
                     Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [],
                     model=Path(args.model) if args.model else None,
@@ -352,9 +349,6 @@ def build_parser() -> argparse.ArgumentParser:
                                    "files, with ground truth (ball circles, robot and post boxes) in a table.")
     p.add_argument("--out", required=True, help="folder for the log files")
     p.add_argument("--truth", required=True, help="Parquet file for the ground truth")
-    p.add_argument("--seed", type=int, help="override simulate.seed")
-    p.add_argument("--logs", type=int, help="override simulate.logs")
-    p.add_argument("--frames-per-log", type=int, help="override simulate.frames_per_log")
     p.set_defaults(run=_simulate)
 
     p = sub.add_parser("extract", help="logs / videos / image folders -> frames store (every Nth frame)",
@@ -365,8 +359,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="frames store folder (replaced atomically)")
     p.add_argument("--every-nth", type=int, help="override extract.every_nth (default 20)")
     p.add_argument("--png", metavar="DIR", help="also write upper_%%06d.png / lower_%%06d.png per source, by timestamp")
-    p.add_argument("--codec", help="override extract.codec (png, webp, zstd)")
-    p.add_argument("--workers", type=int, help="override extract.workers (0 = all cores)")
     p.set_defaults(run=_extract)
 
     p = sub.add_parser("prelabel", help="pseudo-label every frame (classical, a trained detector, YOLO-World, "
@@ -389,7 +381,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", required=True, help="frames store folder")
     p.add_argument("--labels", required=True, help="labels Parquet file (pseudo or refined)")
     p.add_argument("--out", required=True, help="patches folder (replaced atomically)")
-    p.add_argument("--seed", type=int, help="override patches.seed")
     p.set_defaults(run=_patches)
 
     p = sub.add_parser("export-labels", help="frames + labels -> CVAT / COCO / YOLO / Label Studio for refinement",
@@ -451,9 +442,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="JSON", help="summary: tasks and their sizes, final losses")
     p.add_argument("--live", metavar="DIR", help="dvclive folder")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its saved state")
-    p.add_argument("--iterations", type=int, help="override maml.meta_iterations")
-    p.add_argument("--init", help="override maml.init (random or a checkpoint)")
-    p.add_argument("--seed", type=int, help="override maml.seed")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override maml.device")
     p.set_defaults(run=_maml)
 
@@ -593,7 +581,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="models/ball_detector.onnx", help="ONNX file (default: %(default)s)")
     p.add_argument("--card", default="models/model_card.md", help="model card (default: %(default)s)")
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")
-    p.add_argument("--opset", type=int, help="override export.opset")
     p.add_argument("--proposer", help="also export this proposer checkpoint (models/proposer.pt)")
     p.add_argument("--proposer-out", help="its ONNX file (default: ball_proposer.onnx beside --out)")
     p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics), "

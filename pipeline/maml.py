@@ -448,7 +448,8 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
     optimizer = torch.optim.Adam(model.parameters(), lr=params.outer_lr)
     book = RunBook("maml", _fingerprint(params, {"tasks": {n: len(d) for n, d in sorted(train_tasks.items())},
                                                  **(fingerprint_extra or {})}),
-                   state_path, metrics_csv=metrics_csv, csv_columns=CSV_COLUMNS, live_dir=live_dir, kind="maml")
+                   state_path, row="iteration", metrics_csv=metrics_csv, csv_columns=CSV_COLUMNS,
+                   live_dir=live_dir, kind="maml")
     best = Best(weights=cpu_copy(model.state_dict()))
     start = 0
     state = book.resume(resume)

@@ -456,8 +456,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
                         torch.amp.GradScaler(device.type, enabled=amp))
 
     # Bookkeeping: continue from the saved state when it is this run's.
-    book = RunBook(f"train {task.name}", _fingerprint(task, config), state_path, metrics_csv=metrics_csv,
-                   live_dir=live_dir)
+    book = RunBook(task.name, _fingerprint(task, config), state_path, metrics_csv=metrics_csv, live_dir=live_dir)
     best = Best(weights=cpu_copy(model.state_dict()))
     epoch, bad_epochs, stopped = 0, 0, False
     state = book.resume(resume)
@@ -469,7 +468,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
         best = Best(state["best_val_loss"], state["best_epoch"], state["best_model"])
 
     # Epochs: train, validate, keep the best, save the state.
-    with book.running(epochs * steps_per_epoch, epoch * steps_per_epoch, "batch", progress), \
+    with book.running(epochs * steps_per_epoch, epoch * steps_per_epoch, "batch", progress, f"train {task.name}"), \
             torch_threads(config.threads), fused_layers(model, config.fused_kernels and device.type == "cpu"):
         while epoch < epochs and not stopped:
             epoch += 1

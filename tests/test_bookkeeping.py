@@ -20,14 +20,16 @@ def _book(tmp_path, fingerprint=None, **kwargs) -> RunBook:
     return RunBook("train x", fingerprint or {"lr": 0.1}, tmp_path / "state.pt", **kwargs)
 
 
-def test_a_saved_state_resumes_with_its_history_and_fields(tmp_path):
+def test_a_saved_state_resumes_with_its_history_and_fields(tmp_path, caplog):
     model = nn.Linear(2, 1)
     book = _book(tmp_path, metrics_csv=tmp_path / "curves.csv")
     with book.running(total=2, done=0, unit="batch", progress=False):
         book.record({"epoch": 1, "train_loss": 0.5, "val_loss": 0.25, "lr": 0.1})
         book.save(model, epoch=1, extra=torch.ones(2))
     again = _book(tmp_path)
-    state = again.resume(True)
+    with caplog.at_level(logging.INFO):
+        state = again.resume(True)
+    assert "resuming train x from epoch 1" in caplog.text  # what the CLI shows
     assert state["epoch"] == 1 and torch.equal(state["extra"], torch.ones(2))
     assert again.history == [{"epoch": 1, "train_loss": 0.5, "val_loss": 0.25, "lr": 0.1}]
     assert all(torch.equal(state["model"][k], v) for k, v in model.state_dict().items())
