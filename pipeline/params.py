@@ -15,6 +15,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.errors import ParamsError
+from pipeline.limits import problems_of
 
 DEFAULT_PARAMS = Path("params.yaml")
 
@@ -60,8 +61,9 @@ def _check(value, hint) -> bool:
 def build(cls, values: dict, section: str):
     """Instantiate the dataclass ``cls`` from ``values``; every problem listed in one error.
 
-    A dataclass may define ``validate(self) -> list[str]`` for range checks; a field typed as a
-    dataclass is a nested section, built the same way.
+    A field's limits are declared with it (``pipeline.limits.setting``); a dataclass may define
+    ``validate(self) -> list[str]`` for what they cannot say (checks across fields). A field
+    typed as a dataclass is a nested section, built the same way.
     """
     obj, problems = build_checked(cls, values, section)
     if problems:
@@ -85,10 +87,10 @@ def build_checked(cls, values: dict, section: str):
             typed[name] = values[name]
         else:
             problems.append(f"{section}.{name}: expected {_describe(hints[name])}, got {values[name]!r}")
-    # Range checks on the well-typed values (the others fall back to defaults here), so one
-    # message lists every problem.
+    # Limits and validate() on the well-typed values (the others fall back to defaults here), so
+    # one message lists every problem.
     obj = cls(**typed)
-    problems += [f"{section}.{p}" for p in getattr(obj, "validate", lambda: [])()]
+    problems += [f"{section}.{p}" for p in problems_of(obj)]
     return obj, problems
 
 

@@ -23,9 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "pipeline"
 # Modules whose change cannot change an output: error classes and their messages, argument
 # parsing (every value it passes on comes from params.yaml, which DVC tracks by key), the
-# params file's reader (check-params depends on it and heads every stage), package markers.
-EXEMPT = {"pipeline/errors.py", "pipeline/cli.py", "pipeline/params.py", "pipeline/__init__.py",
-          "pipeline/__main__.py"}
+# params file's reader (check-params depends on it and heads every stage) and the settings'
+# limits it checks (a value they refuse stops a stage, one they accept reaches it as it is),
+# package markers.
+EXEMPT = {"pipeline/errors.py", "pipeline/cli.py", "pipeline/params.py", "pipeline/limits.py",
+          "pipeline/__init__.py", "pipeline/__main__.py"}
 
 
 def code_of(handler) -> set[str]:
