@@ -23,6 +23,7 @@ import torch
 
 from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import ParamsError, PipelineError
+from pipeline.limits import problems_of
 from pipeline.models import FeatureExtractor, ModelConfig, split_state
 from pipeline.params import build, build_checked, load_section
 from pipeline.pretext import TASKS
@@ -42,7 +43,7 @@ class PretrainConfig:
 
     def validate(self) -> list[str]:
         problems = [] if self.task in TASKS else [f"task: unknown task {self.task!r} (known: {sorted(TASKS)})"]
-        problems += [f"train.{p}" for p in self.train.validate()]
+        problems += [f"train.{p}" for p in problems_of(self.train)]
         if self.task in TASKS:
             try:
                 TASKS[self.task](**self.task_params)

@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.limits import problems_of, setting
 from pipeline.models.detector import fused_layers
 from pipeline.models.task import Task
 from pipeline.store import atomic_file
@@ -71,43 +72,26 @@ _RESUMABLE_CHANGES = ("device", "threads", "early_stopping", "keep")
 class TrainConfig:
     """``train`` section of params.yaml (a stage may override single values)."""
 
-    epochs: int = 10
-    steps: int = 0  # > 0: a budget of optimizer steps instead of epochs (the same for every data size)
-    batch_size: int = 256
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
-    schedule: str = "cosine"  # cosine (to 0 after the warmup) or constant
+    epochs: int = setting(10, ge=1)
+    steps: int = setting(0, ge=0)  # > 0: a budget of optimizer steps instead of epochs (the same for every data size)
+    batch_size: int = setting(256, ge=1)
+    lr: float = setting(3e-3, ge=0, finite=True)
+    weight_decay: float = setting(1e-4, ge=0, finite=True)
+    schedule: str = setting("cosine", choices=SCHEDULES)  # cosine (to 0 after the warmup) or constant
     warmup_epochs: float = 0.5  # linear warmup from 0, in epochs (fractions allowed)
-    early_stopping: int = 0  # epochs without a better validation loss before stopping; 0 = off
-    keep: str = "best"  # weights returned: the best validation loss's epoch, or the last epoch's
-    seed: int = 0
-    device: str = "auto"  # auto = CUDA when present, else CPU
+    early_stopping: int = setting(0, ge=0)  # epochs without a better validation loss before stopping; 0 = off
+    keep: str = setting("best", choices=KEEP)  # weights returned: the best validation loss's epoch, or the last epoch's
+    seed: int = setting(0, ge=0)
+    device: str = setting("auto", choices=DEVICES)  # auto = CUDA when present, else CPU
     amp: bool = True  # float16 autocast + GradScaler; CUDA only (ignored on the CPU)
-    threads: int = 0  # torch CPU threads; 0 = torch's default
+    threads: int = setting(0, ge=0)  # torch CPU threads; 0 = torch's default
     fused_kernels: bool = True  # CPU: separable layers and decoder through pipeline.models.fused where it builds
-    max_batches_per_epoch: int = 0  # 0 = every batch; caps train and validation batches per epoch
+    max_batches_per_epoch: int = setting(0, ge=0)  # 0 = every batch; caps train and validation batches per epoch
 
     def validate(self) -> list[str]:
-        problems = []
-        for name in ("epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                problems.append(f"{name}: must be >= 1, got {getattr(self, name)}")
-        if not (self.lr >= 0 and math.isfinite(self.lr)):
-            problems.append(f"lr: must be a finite number >= 0, got {self.lr}")
-        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
-            problems.append(f"weight_decay: must be a finite number >= 0, got {self.weight_decay}")
-        if self.schedule not in SCHEDULES:
-            problems.append(f"schedule: must be one of {list(SCHEDULES)}, got {self.schedule!r}")
         if not 0 <= self.warmup_epochs <= self.epochs:
-            problems.append(f"warmup_epochs: must be in 0..epochs ({self.epochs}), got {self.warmup_epochs}")
-        for name in ("steps", "early_stopping", "threads", "max_batches_per_epoch", "seed"):
-            if getattr(self, name) < 0:
-                problems.append(f"{name}: must be >= 0, got {getattr(self, name)}")
-        if self.keep not in KEEP:
-            problems.append(f"keep: must be one of {list(KEEP)}, got {self.keep!r}")
-        if self.device not in DEVICES:
-            problems.append(f"device: must be one of {list(DEVICES)}, got {self.device!r}")
-        return problems
+            return [f"warmup_epochs: must be in 0..epochs ({self.epochs}), got {self.warmup_epochs}"]
+        return []
 
     def run_epochs(self, steps_per_epoch: int) -> int:
         """The epochs a run takes: ``epochs``, or with a step budget the whole epochs nearest to
@@ -117,7 +101,7 @@ class TrainConfig:
         return max(1, round(self.steps / max(1, steps_per_epoch)))
 
     def checked(self) -> TrainConfig:
-        problems = self.validate()
+        problems = problems_of(self)
         if problems:
             raise ParamsError([f"train.{p}" for p in problems])
         return self

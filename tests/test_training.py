@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from pipeline.errors import PipelineError
+from pipeline.limits import problems_of
 from pipeline.models import DetectionTask, FeatureExtractor, ModelConfig
 from pipeline.patchset import patch_pixels
 from pipeline.pretext import TASKS
@@ -189,7 +190,7 @@ def test_patch_data_from_table_matches_per_row_decode():
 
 
 def test_config_validation_and_device():
-    problems = TrainConfig(epochs=0, schedule="step", device="tpu", lr=-1).validate()
+    problems = problems_of(TrainConfig(epochs=0, schedule="step", device="tpu", lr=-1))
     assert len(problems) == 5 and any("schedule" in p for p in problems)
     with pytest.raises(PipelineError, match="train.epochs"):
         TrainConfig(epochs=0).checked()
@@ -219,7 +220,7 @@ def test_step_budget_trains_every_data_size_as_long(tmp_path):
     # one batch per pass: passes grouped into epochs of 2 steps, not 24 epochs of one
     assert runs[8].epochs_run == 12 and runs[32].epochs_run == 6
     assert lr_factor(23, 4, config) < 0.01 < lr_factor(12, 4, config)
-    assert TrainConfig(steps=-1).validate() == ["steps: must be >= 0, got -1"]
+    assert problems_of(TrainConfig(steps=-1)) == ["steps: must be >= 0, got -1"]
 
 
 def test_optimizer_is_fused_adamw_on_the_cpu():
@@ -304,4 +305,4 @@ def test_keep_last_returns_the_last_epochs_weights(tmp_path):
     state = torch.load(tmp_path / "state.pt", weights_only=True)
     assert result.best_epoch == 3 and result.best_val_loss == result.history[-1]["val_loss"]
     assert all(torch.equal(v, state["model"][k]) for k, v in model.state_dict().items())
-    assert TrainConfig(keep="first").validate() == ["keep: must be one of ['best', 'last'], got 'first'"]
+    assert problems_of(TrainConfig(keep="first")) == ["keep: must be one of ['best', 'last'], got 'first'"]
