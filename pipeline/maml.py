@@ -65,6 +65,7 @@ from torch.func import functional_call
 
 from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.limits import problems_of, setting
 from pipeline.models import (
     BallDetector,
     DetectionTask,
@@ -108,59 +109,41 @@ class MamlParams:
 
     init: str = "random"  # random, or a checkpoint (e.g. models/pretext/edge.pt) loaded into the detector
     model: dict = field(default_factory=dict)  # ModelConfig overrides for init random (a checkpoint brings its own)
-    conditions: str = "auto"  # auto: the condition metadata when present, else k-means; or metadata / kmeans
-    n_conditions: int = 4  # k of the k-means fallback
+    # auto: the condition metadata when present, else k-means; or metadata / kmeans
+    conditions: str = setting("auto", choices=CONDITION_SOURCES)
+    n_conditions: int = setting(4, ge=1)  # k of the k-means fallback
     holdout: list[str] = field(default_factory=list)  # conditions left out of meta-training (for adapt)
-    meta_iterations: int = 50
-    meta_batch: int = 3  # tasks per meta-iteration (drawn without replacement where there are enough)
-    support: int = 16  # patches per support set
-    query: int = 32  # patches per query set
-    ball_fraction: float = 0.5  # share of balls in a support set (and adapt's shots), where a task has enough
-    query_ball_fraction: float | None = None  # the same for query sets; null: the task's own share (as deployed)
-    inner_steps: int = 1  # K
-    adapt_steps: int = 5  # default steps of the adapt command from this initialisation (MAML tests with more too)
-    inner_lr: float = 0.02  # SGD step of the inner loop
-    inner_layers: str = "all"  # all, or heads (ANIL: classifier + regressor adapt, the extractor is shared)
+    meta_iterations: int = setting(50, ge=1)
+    meta_batch: int = setting(3, ge=1)  # tasks per meta-iteration (drawn without replacement where there are enough)
+    support: int = setting(16, ge=1)  # patches per support set
+    query: int = setting(32, ge=1)  # patches per query set
+    # share of balls in a support set (and adapt's shots), where a task has enough
+    ball_fraction: float = setting(0.5, ge=0, le=1)
+    # the same for query sets; null: the task's own share (as deployed)
+    query_ball_fraction: float | None = setting(None, ge=0, le=1)
+    inner_steps: int = setting(1, ge=1)  # K
+    # default steps of the adapt command from this initialisation (MAML tests with more too)
+    adapt_steps: int = setting(5, ge=1)
+    inner_lr: float = setting(0.02, ge=0, finite=True)  # SGD step of the inner loop
+    # all, or heads (ANIL: classifier + regressor adapt, the extractor is shared)
+    inner_layers: str = setting("all", choices=INNER_LAYERS)
     first_order: bool = False  # true: FOMAML (no second-order terms)
-    outer_lr: float = 1e-3  # Adam
-    grad_clip: float = 10.0  # max norm of the meta-gradient; 0 = off
-    reg_weight: float = 1.0  # weight of the (x, y, r) L1 term of the detector loss
-    val_every: int = 10  # iterations between validations (and the last iteration); 0 = never
-    val_episodes: int = 2  # fixed support/query draws per validation task
-    checkpoint_every: int = 10  # iterations between saved meta-training states (and the last one)
-    seed: int = 0
-    device: str = "auto"
-    threads: int = 1  # torch CPU threads; support sets of 16 gain nothing from more; 0 = torch's default
+    outer_lr: float = setting(1e-3, ge=0, finite=True)  # Adam
+    grad_clip: float = setting(10.0, ge=0, finite=True)  # max norm of the meta-gradient; 0 = off
+    reg_weight: float = setting(1.0, ge=0, finite=True)  # weight of the (x, y, r) L1 term of the detector loss
+    val_every: int = setting(10, ge=0)  # iterations between validations (and the last iteration); 0 = never
+    val_episodes: int = setting(2, ge=1)  # fixed support/query draws per validation task
+    checkpoint_every: int = setting(10, ge=0)  # iterations between saved meta-training states (and the last one)
+    seed: int = setting(0, ge=0)
+    device: str = setting("auto", choices=("auto", "cpu", "cuda"))
+    threads: int = setting(1, ge=0)  # torch CPU threads; support sets of 16 gain nothing from more; 0 = torch's default
 
     def validate(self) -> list[str]:
-        problems = []
-        for name in ("meta_iterations", "meta_batch", "support", "query", "inner_steps", "adapt_steps",
-                     "n_conditions", "val_episodes"):
-            if getattr(self, name) < 1:
-                problems.append(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("val_every", "checkpoint_every", "seed", "threads"):
-            if getattr(self, name) < 0:
-                problems.append(f"{name}: must be >= 0, got {getattr(self, name)}")
-        for name in ("inner_lr", "outer_lr", "grad_clip", "reg_weight"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                problems.append(f"{name}: must be a finite number >= 0, got {value}")
-        for name in ("ball_fraction", "query_ball_fraction"):
-            value = getattr(self, name)
-            if value is not None and not 0 <= value <= 1:
-                problems.append(f"{name}: must be in 0..1, got {value}")
-        if self.conditions not in CONDITION_SOURCES:
-            problems.append(f"conditions: must be one of {list(CONDITION_SOURCES)}, got {self.conditions!r}")
-        if self.inner_layers not in INNER_LAYERS:
-            problems.append(f"inner_layers: must be one of {list(INNER_LAYERS)}, got {self.inner_layers!r}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            problems.append(f"device: must be auto, cpu or cuda, got {self.device!r}")
         known = {f.name for f in fields(ModelConfig)}
-        problems += [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
-        return problems
+        return [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
 
     def checked(self) -> MamlParams:
-        problems = self.validate()
+        problems = problems_of(self)
         if problems:
             raise ParamsError([f"maml.{p}" for p in problems])
         return self

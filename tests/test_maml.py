@@ -14,6 +14,7 @@ from torch.func import functional_call
 
 from pipeline import schema, store
 from pipeline.errors import InputError, ParamsError, PipelineError
+from pipeline.limits import problems_of
 from pipeline.maml import (
     CSV_COLUMNS,
     MamlParams,
@@ -437,7 +438,7 @@ def test_bad_inputs_give_clear_errors(splits_dir, tmp_path):
     with pytest.raises(ParamsError, match=r"maml.holdout: unknown condition\(s\) \['mars'\]"):
         maml_stage(splits_dir, tmp_path / "m.pt", tmp_path / "m.csv", None, stage_params(holdout=["mars"]),
                    progress=False)
-    problems = MamlParams(inner_layers="some", meta_batch=0, ball_fraction=2, model={"depth": 3}).validate()
+    problems = problems_of(MamlParams(inner_layers="some", meta_batch=0, ball_fraction=2, model={"depth": 3}))
     assert len(problems) == 4
     with pytest.raises(ParamsError, match="maml.inner_layers"):
         MamlParams(inner_layers="some").checked()
