@@ -39,6 +39,7 @@ from pipeline import store
 from pipeline.errors import InputError
 from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.inference import ort_session
+from pipeline.limits import setting
 from pipeline.models import BallDetector, BallProposer, load_checkpoint, load_into_detector, load_proposer
 
 INPUT = "patch"
@@ -52,17 +53,9 @@ PROPOSER_OUTPUT = "map"
 class ExportConfig:
     """``export`` section of params.yaml."""
 
-    opset: int = 17  # ONNX opset (>= 17)
+    opset: int = setting(17, ge=17, le=23)  # ONNX opset (>= 17)
     torchscript: bool = False  # also write models/ball_detector.pt (torch.jit.trace)
-    tolerance: float = 1e-5  # ONNX Runtime vs PyTorch, max abs difference on random patches
-
-    def validate(self) -> list[str]:
-        problems = []
-        if not 17 <= self.opset <= 23:
-            problems.append(f"opset: must be in 17..23, got {self.opset}")
-        if not 0 < self.tolerance < 1:
-            problems.append(f"tolerance: must be in (0, 1), got {self.tolerance}")
-        return problems
+    tolerance: float = setting(1e-5, gt=0, lt=1)  # ONNX Runtime vs PyTorch, max abs difference on random patches
 
 
 class Deployed(nn.Module):

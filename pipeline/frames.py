@@ -25,6 +25,7 @@ from tqdm import tqdm
 from pipeline import imaging, logs, schema, store
 from pipeline.errors import InputError
 from pipeline.imaging import FrameError
+from pipeline.limits import setting
 from pipeline.logs.base import LogImage, LogReader, ReadReport
 
 Frame = tuple[dict, np.ndarray]
@@ -35,23 +36,11 @@ class ExtractConfig:
     """``extract`` section of params.yaml."""
 
     input: str = "data/sim/logs"  # what dvc.yaml passes as --input (file or folder)
-    every_nth: int = 20  # keep the Nth, 2Nth, ... upper image (and the lower images after it)
-    codec: str = "png"  # lossless codec of stored frames: png, webp, zstd
+    every_nth: int = setting(20, ge=1)  # keep the Nth, 2Nth, ... upper image (and the lower images after it)
+    codec: str = setting("png", choices=imaging.STORE_CODECS)  # lossless codec of stored frames: png, webp, zstd
     level: int = 1  # codec compression level (png 0-9, zstd 1-22; ignored by webp)
-    workers: int = 0  # threads for decode/encode; 0 = one per CPU core
-    shard_mb: int = 256  # target size of one Parquet shard
-
-    def validate(self) -> list[str]:
-        problems = []
-        if self.every_nth < 1:
-            problems.append(f"every_nth: must be >= 1, got {self.every_nth}")
-        if self.codec not in imaging.STORE_CODECS:
-            problems.append(f"codec: must be one of {list(imaging.STORE_CODECS)}, got {self.codec!r}")
-        if self.workers < 0:
-            problems.append(f"workers: must be >= 0, got {self.workers}")
-        if self.shard_mb < 1:
-            problems.append(f"shard_mb: must be >= 1, got {self.shard_mb}")
-        return problems
+    workers: int = setting(0, ge=0)  # threads for decode/encode; 0 = one per CPU core
+    shard_mb: int = setting(256, ge=1)  # target size of one Parquet shard
 
 
 class EveryNth:

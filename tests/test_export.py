@@ -14,6 +14,7 @@ from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
 from pipeline.export import ExportConfig, best_checkpoint, export, load_detector, parity
 from pipeline.inference import ort_session
+from pipeline.limits import problems_of
 from pipeline.models import BallDetector, ModelConfig, split_state
 from pipeline.windows import crop, hard_candidates
 
@@ -191,8 +192,8 @@ def test_bad_inputs_name_the_file(tmp_path):
 
 
 def test_export_config_validates():
-    assert ExportConfig().validate() == []
-    assert any("opset" in p for p in ExportConfig(opset=13).validate())
+    assert problems_of(ExportConfig()) == []
+    assert any("opset" in p for p in problems_of(ExportConfig(opset=13)))
 
 
 def test_the_proposer_is_exported_beside_the_detector_and_proposes_as_in_pytorch(tmp_path):

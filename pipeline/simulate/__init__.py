@@ -12,13 +12,14 @@ import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from pipeline import schema, store
+from pipeline.limits import setting
 from pipeline.logs import bhuman
 
 FORMATS = ("bhuman", "mcap")
@@ -32,41 +33,24 @@ def _environments() -> list[str]:
     return list(ENVIRONMENTS)
 
 
+def _mcap_schemas() -> tuple[str, ...]:
+    from pipeline.logs.mcap import SCHEMAS
+
+    return SCHEMAS
+
+
 @dataclass
 class SimulateConfig:
     """``simulate`` section of params.yaml."""
 
     seed: int = 2025
-    logs: int = 12
-    frames_per_log: int = 600  # time steps at 30 Hz; each gives one upper and one lower image
-    environments: list[str] = field(default_factory=_environments)
-    formats: list[str] = field(default_factory=lambda: list(FORMATS))
-    mcap_schema: str = "foxglove_compressed"
-    jpeg_quality: int = 75  # the robot's JPEGImage default
-    workers: int = 0  # logs rendered in parallel processes; 0 = one per CPU core
-
-    def validate(self) -> list[str]:
-        from pipeline.logs.mcap import SCHEMAS
-
-        problems = []
-        if self.logs < 1:
-            problems.append(f"logs: must be >= 1, got {self.logs}")
-        if self.frames_per_log < 1:
-            problems.append(f"frames_per_log: must be >= 1, got {self.frames_per_log}")
-        known = _environments()
-        bad = [e for e in self.environments if e not in known]
-        if bad or not self.environments:
-            problems.append(f"environments: must be a non-empty list of {known}, got {self.environments}")
-        bad = [f for f in self.formats if f not in FORMATS]
-        if bad or not self.formats:
-            problems.append(f"formats: must be a non-empty list of {list(FORMATS)}, got {self.formats}")
-        if self.mcap_schema not in SCHEMAS:
-            problems.append(f"mcap_schema: must be one of {list(SCHEMAS)}, got {self.mcap_schema!r}")
-        if not 1 <= self.jpeg_quality <= 100:
-            problems.append(f"jpeg_quality: must be in 1..100, got {self.jpeg_quality}")
-        if self.workers < 0:
-            problems.append(f"workers: must be >= 0, got {self.workers}")
-        return problems
+    logs: int = setting(12, ge=1)
+    frames_per_log: int = setting(600, ge=1)  # time steps at 30 Hz; each gives one upper and one lower image
+    environments: list[str] = setting(factory=_environments, choices=_environments, nonempty=True)
+    formats: list[str] = setting(factory=lambda: list(FORMATS), choices=FORMATS, nonempty=True)
+    mcap_schema: str = setting("foxglove_compressed", choices=_mcap_schemas)
+    jpeg_quality: int = setting(75, ge=1, le=100)  # the robot's JPEGImage default
+    workers: int = setting(0, ge=0)  # logs rendered in parallel processes; 0 = one per CPU core
 
 
 @dataclass
