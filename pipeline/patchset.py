@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from pipeline import schema, store
 from pipeline.errors import InputError
+from pipeline.limits import setting
 from pipeline.windows import CENTRE_MARGIN, ball_window, crop, hard_candidates, window_inside
 
 
@@ -32,41 +33,21 @@ from pipeline.windows import CENTRE_MARGIN, ball_window, crop, hard_candidates, 
 class PatchesConfig:
     """``patches`` section of params.yaml."""
 
-    size: int = 32  # patch side in pixels (the model's input)
-    ball_share: float = 0.625  # ball diameter / patch side, on average (side 1.6 diameters)
-    share_jitter: float = 0.3  # relative spread of that share (uniform, +-)
-    offset_jitter: float = 0.2  # ball centre shift from the patch centre, fraction of the side (+-)
-    positives_per_ball: int = 4  # jittered windows per labelled ball (labels are scarce, crops are free)
+    size: int = setting(32, ge=8, le=256)  # patch side in pixels (the model's input)
+    ball_share: float = setting(0.625, gt=0, le=1)  # ball diameter / patch side, on average (side 1.6 diameters)
+    share_jitter: float = setting(0.3, ge=0, lt=1)  # relative spread of that share (uniform, +-)
+    # ball centre shift from the patch centre, fraction of the side (+-)
+    offset_jitter: float = setting(0.2, ge=0, le=0.5)
+    # jittered windows per labelled ball (labels are scarce, crops are free)
+    positives_per_ball: int = setting(4, ge=1, le=32)
     # Share of those windows with the ball's centre near an edge (EDGE_BAND of the side from it),
     # as a ball cut by the frame border sits in the window detect gives it (moved inside the frame).
-    edge_share: float = 0.0
-    negatives_per_frame: int = 8
-    hard_fraction: float = 0.5  # share of negatives taken at robots' feet and ball-like blobs
-    max_overlap: float = 0.05  # a negative may cover at most this share of a labelled ball's box
+    edge_share: float = setting(0.0, ge=0, le=1)
+    negatives_per_frame: int = setting(8, ge=0)
+    hard_fraction: float = setting(0.5, ge=0, le=1)  # share of negatives taken at robots' feet and ball-like blobs
+    max_overlap: float = setting(0.05, ge=0, lt=1)  # a negative may cover at most this share of a labelled ball's box
     min_ball_radius: float = 2.0  # smaller labelled balls are too small to learn from
     seed: int = 0
-
-    def validate(self) -> list[str]:
-        problems = []
-        if not 8 <= self.size <= 256:
-            problems.append(f"size: must be in 8..256, got {self.size}")
-        if not 0 < self.ball_share <= 1:
-            problems.append(f"ball_share: must be in (0, 1], got {self.ball_share}")
-        if not 0 <= self.share_jitter < 1:
-            problems.append(f"share_jitter: must be in [0, 1), got {self.share_jitter}")
-        if not 0 <= self.offset_jitter <= 0.5:
-            problems.append(f"offset_jitter: must be in [0, 0.5], got {self.offset_jitter}")
-        if not 0 <= self.edge_share <= 1:
-            problems.append(f"edge_share: must be in [0, 1], got {self.edge_share}")
-        if not 1 <= self.positives_per_ball <= 32:
-            problems.append(f"positives_per_ball: must be in 1..32, got {self.positives_per_ball}")
-        if self.negatives_per_frame < 0:
-            problems.append(f"negatives_per_frame: must be >= 0, got {self.negatives_per_frame}")
-        if not 0 <= self.hard_fraction <= 1:
-            problems.append(f"hard_fraction: must be in 0..1, got {self.hard_fraction}")
-        if not 0 <= self.max_overlap < 1:
-            problems.append(f"max_overlap: must be in [0, 1), got {self.max_overlap}")
-        return problems
 
 
 def check_labels(labels: pd.DataFrame, index: pd.DataFrame, path: Path) -> None:

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from pipeline import metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.labelers.base import CLASSES, Detection, Labeller
+from pipeline.limits import setting
 
 BACKENDS = ("classical", "labels", "yolo_world", "detector")
 
@@ -28,10 +29,10 @@ BACKENDS = ("classical", "labels", "yolo_world", "detector")
 class PrelabelConfig:
     """``prelabel`` section of params.yaml."""
 
-    backend: str = "classical"
-    score_threshold: float = 0.3
-    nms_iou: float = 0.5
-    batch_size: int = 16
+    backend: str = setting("classical", choices=BACKENDS)
+    score_threshold: float = setting(0.3, ge=0, le=1)
+    nms_iou: float = setting(0.5, gt=0, le=1)
+    batch_size: int = setting(16, ge=1)
     labels_path: str = ""  # backend "labels": a folder of YOLO txt files or a COCO JSON file
     yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
     weights: str = "models/yolov8s-worldv2.pt"  # yolo_world: local checkpoint; detector: .onnx or detector checkpoint
@@ -42,14 +43,6 @@ class PrelabelConfig:
 
     def validate(self) -> list[str]:
         problems = []
-        if self.backend not in BACKENDS:
-            problems.append(f"backend: must be one of {list(BACKENDS)}, got {self.backend!r}")
-        if not 0 <= self.score_threshold <= 1:
-            problems.append(f"score_threshold: must be in 0..1, got {self.score_threshold}")
-        if not 0 < self.nms_iou <= 1:
-            problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
-        if self.batch_size < 1:
-            problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
         if not self.prompts.get("ball"):
             problems.append(f"prompts: needs at least one 'ball' prompt, got {self.prompts}")
         if self.image_size < 32 or self.image_size % 32:

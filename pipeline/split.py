@@ -18,6 +18,7 @@ import pandas as pd
 
 from pipeline import schema, store
 from pipeline.errors import InputError, PipelineError
+from pipeline.limits import setting
 from pipeline.patchset import PatchesConfig, cut_patches, read_patches
 
 SPLITS = ("train", "val", "test")
@@ -29,18 +30,16 @@ class SplitConfig:
     """``split`` section of params.yaml."""
 
     fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
-    group_by: str = "source"  # source: a log / video / folder; sequence: image-name prefix; frame: none
+    # source: a log / video / folder; sequence: image-name prefix; frame: none
+    group_by: str = setting("source", choices=GROUPINGS)
     seed: int = 0
 
     def validate(self) -> list[str]:
-        problems = []
         if set(self.fractions) != set(SPLITS):
-            problems.append(f"fractions: needs exactly {list(SPLITS)}, got {list(self.fractions)}")
-        elif any(v <= 0 for v in self.fractions.values()) or abs(sum(self.fractions.values()) - 1) > 1e-6:
-            problems.append(f"fractions: must be positive and sum to 1, got {self.fractions}")
-        if self.group_by not in GROUPINGS:
-            problems.append(f"group_by: must be one of {list(GROUPINGS)}, got {self.group_by!r}")
-        return problems
+            return [f"fractions: needs exactly {list(SPLITS)}, got {list(self.fractions)}"]
+        if any(v <= 0 for v in self.fractions.values()) or abs(sum(self.fractions.values()) - 1) > 1e-6:
+            return [f"fractions: must be positive and sum to 1, got {self.fractions}"]
+        return []
 
 
 _TRAILING_NUMBER = re.compile(r"[-_ .]*\d+$")
