@@ -27,6 +27,7 @@ from pipeline.annotations.base import Box, SkippedShapes
 from pipeline.errors import InputError
 from pipeline.labelers.base import CLASSES, ball_circle
 from pipeline.labelers.from_files import frame_key
+from pipeline.limits import setting
 
 IGNORE = "ignore"  # class_map value: a label that is neither ball nor robot (goal posts, spots)
 BOUNDS_TOLERANCE = 0.02  # boxes may overflow the image by this fraction of its side (tools clip late)
@@ -38,22 +39,19 @@ class RefineConfig:
 
     refined: str = "data/sim/refined"  # the refined export: a file or folder in any of the four formats
     keep_unreviewed: bool = False  # frames absent from the refined set keep their pseudo-labels
-    class_map: dict[str, str] = field(default_factory=lambda: {
+    class_map: dict[str, str] = setting(factory=lambda: {
         "ball": "ball", "sports ball": "ball", "soccer ball": "ball", "robot": "robot", "nao": "robot",
-        "goalpost": IGNORE, "goal post": IGNORE, "goalspot": IGNORE, "penalty spot": IGNORE})
+        "goalpost": IGNORE, "goal post": IGNORE, "goalspot": IGNORE, "penalty spot": IGNORE},
+        choices=(*CLASSES, IGNORE))
     yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
     moved_iou: float = 0.9  # audit: a pseudo box paired with a refined one below this IoU was moved
     pair_iou: float = 0.1  # audit: below this IoU a pseudo and a refined box are different objects
 
     def validate(self) -> list[str]:
-        problems = []
-        bad = {k: v for k, v in self.class_map.items() if v not in (*CLASSES, IGNORE)}
-        if bad:
-            problems.append(f"class_map: values must be one of {[*CLASSES, IGNORE]}, got {bad}")
         if not 0 < self.pair_iou <= self.moved_iou <= 1:
-            problems.append(f"pair_iou / moved_iou: need 0 < pair_iou <= moved_iou <= 1, got {self.pair_iou}, "
-                            f"{self.moved_iou}")
-        return problems
+            return [f"pair_iou / moved_iou: need 0 < pair_iou <= moved_iou <= 1, got {self.pair_iou}, "
+                    f"{self.moved_iou}"]
+        return []
 
 
 @dataclass

@@ -30,13 +30,14 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
+from pipeline.limits import setting
 from pipeline.windows import ball_window, hard_candidates
 
 GENERATORS = ("learned", "classical", "sliding")
@@ -47,49 +48,28 @@ MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
 class DetectConfig:
     """``detect`` section of params.yaml (full-frame detection with the patch model)."""
 
-    proposals: str = "learned"  # candidate generator: learned, classical or sliding
+    proposals: str = setting("learned", choices=GENERATORS)  # candidate generator: learned, classical or sliding
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
-    learned_scales: list[float] = field(default_factory=lambda: [0.7, 1.0, 1.4])  # window side x the proposed ball's
-    classical_scales: list[float] = field(default_factory=lambda: [0.8, 1.25, 2.0])  # window side x blob size
-    max_candidates: int = 48  # learned / classical windows per frame at most (strongest first)
-    sliding_scales: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.4])  # window side / frame height
-    sliding_stride: float = 0.5  # sliding window step / side
-    score_threshold: float = 0.1  # detections kept in the table (low: AP integrates over scores)
-    draw_threshold: float = 0.5  # detections drawn on overlays
-    nms_iou: float = 0.3  # circle IoU above which the weaker of two detections is dropped
-    refine_passes: int = 2  # detections re-cut around their circle at the trained scale; mean of the views
-    batch_size: int = 64  # patches per model call
-    every_nth: int = 1  # logs / videos: every Nth upper image (and the lower after it), as extract does
+    # window side x the proposed ball's
+    learned_scales: list[float] = setting(factory=lambda: [0.7, 1.0, 1.4], gt=0, nonempty=True)
+    # window side x blob size
+    classical_scales: list[float] = setting(factory=lambda: [0.8, 1.25, 2.0], gt=0, nonempty=True)
+    max_candidates: int = setting(48, ge=1)  # learned / classical windows per frame at most (strongest first)
+    # window side / frame height
+    sliding_scales: list[float] = setting(factory=lambda: [0.05, 0.1, 0.2, 0.4], gt=0, le=1, nonempty=True)
+    sliding_stride: float = setting(0.5, gt=0, le=1)  # sliding window step / side
+    score_threshold: float = setting(0.1, ge=0, le=1)  # detections kept in the table (low: AP integrates over scores)
+    draw_threshold: float = setting(0.5, ge=0, le=1)  # detections drawn on overlays
+    nms_iou: float = setting(0.3, gt=0, le=1)  # circle IoU above which the weaker of two detections is dropped
+    # detections re-cut around their circle at the trained scale; mean of the views
+    refine_passes: int = setting(2, ge=0, le=5)
+    batch_size: int = setting(64, ge=1)  # patches per model call
+    # logs / videos: every Nth upper image (and the lower after it), as extract does
+    every_nth: int = setting(1, ge=1)
     # The labelled real frames stage detect-real scores the chosen model on (skipped when absent).
     real_name: str = "RoboEireann"
     real_images: str = "../shared/data/spl-roboeireann/images"
     real_labels: str = "../shared/data/spl-roboeireann/labels"
-
-    def validate(self) -> list[str]:
-        problems = []
-        if self.proposals not in GENERATORS:
-            problems.append(f"proposals: must be one of {list(GENERATORS)}, got {self.proposals!r}")
-        for name in ("classical_scales", "learned_scales"):
-            if not getattr(self, name) or min(getattr(self, name)) <= 0:
-                problems.append(f"{name}: must be positive numbers, got {getattr(self, name)}")
-        if self.max_candidates < 1:
-            problems.append(f"max_candidates: must be >= 1, got {self.max_candidates}")
-        if not self.sliding_scales or not all(0 < s <= 1 for s in self.sliding_scales):
-            problems.append(f"sliding_scales: must be in (0, 1] (of the frame height), got {self.sliding_scales}")
-        if not 0 < self.sliding_stride <= 1:
-            problems.append(f"sliding_stride: must be in (0, 1], got {self.sliding_stride}")
-        for name in ("score_threshold", "draw_threshold"):
-            if not 0 <= getattr(self, name) <= 1:
-                problems.append(f"{name}: must be in 0..1, got {getattr(self, name)}")
-        if not 0 < self.nms_iou <= 1:
-            problems.append(f"nms_iou: must be in (0, 1], got {self.nms_iou}")
-        if not 0 <= self.refine_passes <= 5:
-            problems.append(f"refine_passes: must be in 0..5, got {self.refine_passes}")
-        if self.batch_size < 1:
-            problems.append(f"batch_size: must be >= 1, got {self.batch_size}")
-        if self.every_nth < 1:
-            problems.append(f"every_nth: must be >= 1, got {self.every_nth}")
-        return problems
 
 
 def blob_windows(blobs: np.ndarray, width: int, height: int, scales, ball_share: float,
