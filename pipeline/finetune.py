@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
+from pipeline.limits import setting
 from pipeline.models import BallDetector, ModelConfig, split_state
 from pipeline.models.checkpoint import load_checkpoint, load_into_detector
 from pipeline.models.task import DetectionTask
@@ -40,30 +41,21 @@ SPLITS = ("train", "val", "test")
 class FinetuneConfig:
     """``finetune`` section of params.yaml (``train`` holds overrides of the ``train`` section)."""
 
-    inits: list[str] = field(default_factory=lambda: [RANDOM, "colorization", "edge", "triplet", "maml"])
-    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    label_fractions: list[float] = field(default_factory=lambda: [1.0])
-    reg_weight: float = 10.0  # weight of the (x, y, r) L1 term against the BCE
-    ball_weight: float = 1.0  # weight of ball patches in the BCE (no-ball patches: 1)
+    inits: list[str] = setting(factory=lambda: [RANDOM, "colorization", "edge", "triplet", "maml"], nonempty=True)
+    seeds: list[int] = setting(factory=lambda: [0, 1, 2], nonempty=True)
+    label_fractions: list[float] = setting(factory=lambda: [1.0], gt=0, le=1, nonempty=True)
+    reg_weight: float = setting(10.0, ge=0)  # weight of the (x, y, r) L1 term against the BCE
+    ball_weight: float = setting(1.0, gt=0)  # weight of ball patches in the BCE (no-ball patches: 1)
     final_splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])  # the deployed model learns these
     hard_negatives: HardNegativesConfig = field(default_factory=HardNegativesConfig)  # the deployed model's rounds
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
         problems = []
-        if not self.inits or len(set(self.inits)) != len(self.inits):
+        if len(set(self.inits)) != len(self.inits):
             problems.append(f"inits: need distinct names, got {self.inits}")
-        if not self.seeds:
-            problems.append("seeds: need at least one seed")
-        bad = [f for f in self.label_fractions if not 0 < f <= 1]
-        if bad or not self.label_fractions:
-            problems.append(f"label_fractions: each must be in (0, 1], got {self.label_fractions}")
         if "train" not in self.final_splits or not set(self.final_splits) <= set(SPLITS):
             problems.append(f"final_splits: the train split and any of val, test; got {self.final_splits}")
-        if self.reg_weight < 0:
-            problems.append(f"reg_weight: must be >= 0, got {self.reg_weight}")
-        if not self.ball_weight > 0:
-            problems.append(f"ball_weight: must be > 0, got {self.ball_weight}")
         return problems
 
 

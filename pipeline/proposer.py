@@ -19,6 +19,7 @@ import pandas as pd
 from pipeline import metrics, schema, store
 from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
+from pipeline.limits import setting
 from pipeline.models import BallProposer, ProposalTask, ProposerConfig
 from pipeline.models.checkpoint import PROPOSER
 from pipeline.params import build, load_section
@@ -34,9 +35,9 @@ class ProposerParams:
     """``proposer`` section of params.yaml (``train`` holds overrides of the ``train`` section)."""
 
     input_size: list[int] = field(default_factory=lambda: [320, 240])  # (width, height) frames are resized to
-    splits: list[str] = field(default_factory=lambda: ["train"])  # the frames it learns from
+    splits: list[str] = setting(factory=lambda: ["train"], choices=SPLITS, nonempty=True)  # the frames it learns from
     zoom: list[float] = field(default_factory=lambda: [0.3, 1.5])  # augmentation: zoom range (below 1: far balls)
-    reg_weight: float = 1.0  # L1 of centre offset and log radius against the focal loss
+    reg_weight: float = setting(1.0, ge=0)  # L1 of centre offset and log radius against the focal loss
     train: dict = field(default_factory=dict)
 
     def validate(self) -> list[str]:
@@ -45,12 +46,8 @@ class ProposerParams:
             ProposerConfig(input_size=tuple(self.input_size))
         except (TypeError, ValueError) as exc:
             problems.append(str(exc).removeprefix("invalid proposer config: "))
-        if not self.splits or not set(self.splits) <= set(SPLITS):
-            problems.append(f"splits: some of {list(SPLITS)}, got {self.splits}")
         if len(self.zoom) != 2 or not 0 < self.zoom[0] <= self.zoom[1]:
             problems.append(f"zoom: [min, max] with 0 < min <= max, got {self.zoom}")
-        if self.reg_weight < 0:
-            problems.append(f"reg_weight: must be >= 0, got {self.reg_weight}")
         return problems
 
 

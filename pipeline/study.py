@@ -15,6 +15,7 @@ import pandas as pd
 from torch import nn
 
 from pipeline.errors import InputError, ParamsError
+from pipeline.limits import setting
 from pipeline.models import ModelConfig
 from pipeline.patchset import read_patches
 from pipeline.pretext import TASKS
@@ -27,17 +28,15 @@ MANIFEST_COLUMNS = ("patch_id", "split")
 class PretextParams:
     """``pretext`` section of params.yaml."""
 
-    tasks: list[str] = field(default_factory=lambda: ["colorization", "edge", "triplet"])
+    tasks: list[str] = setting(factory=lambda: ["colorization", "edge", "triplet"], choices=TASKS)
     model: dict = field(default_factory=dict)  # ModelConfig overrides shared by all tasks, e.g. {norm: group}
     colorization: dict = field(default_factory=dict)  # task keyword arguments (+ optional train: overrides)
     edge: dict = field(default_factory=dict)
     triplet: dict = field(default_factory=lambda: {"embedding_dim": 64, "margin": 0.2})
 
     def validate(self) -> list[str]:
-        problems = [f"tasks: unknown task {t!r} (known: {sorted(TASKS)})" for t in self.tasks if t not in TASKS]
         known = {f.name for f in fields(ModelConfig)}
-        problems += [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
-        return problems
+        return [f"model.{k}: unknown model setting (known: {sorted(known)})" for k in self.model if k not in known]
 
     def model_config(self) -> ModelConfig:
         """The detector's config from ``model`` (pretext tasks and fine-tuning share it)."""
@@ -78,19 +77,9 @@ def run_name(init: str, seed: int, fraction: float) -> str:
 class HardNegativesConfig:
     """``finetune.hard_negatives`` of params.yaml: the deployed model's mining rounds."""
 
-    rounds: int = 0  # 0: none
-    threshold: float = 0.3  # detections at least this sure are mined
-    per_frame: int = 4  # the strongest wrong detections kept per frame
-
-    def validate(self) -> list[str]:
-        problems = []
-        if self.rounds < 0:
-            problems.append(f"rounds: must be >= 0, got {self.rounds}")
-        if not 0 < self.threshold < 1:
-            problems.append(f"threshold: must be in (0, 1), got {self.threshold}")
-        if self.per_frame < 1:
-            problems.append(f"per_frame: must be >= 1, got {self.per_frame}")
-        return problems
+    rounds: int = setting(0, ge=0)  # 0: none
+    threshold: float = setting(0.3, gt=0, lt=1)  # detections at least this sure are mined
+    per_frame: int = setting(4, ge=1)  # the strongest wrong detections kept per frame
 
 
 #: (detector, round) -> the hard negatives it finds on the training frames

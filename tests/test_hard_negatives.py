@@ -10,6 +10,7 @@ import torch
 from pipeline import schema
 from pipeline.hard_negatives import as_patch_data, frame_miner, mine
 from pipeline.inference import crop_windows
+from pipeline.limits import problems_of
 from pipeline.patchset import PatchesConfig
 from pipeline.proposals import DetectConfig
 from pipeline.study import HardNegativesConfig
@@ -95,4 +96,4 @@ def test_the_frame_miner_reads_labels_and_names_its_round():
                                           ({"threshold": 1.0}, "threshold: must be in (0, 1)"),
                                           ({"per_frame": 0}, "per_frame: must be >= 1")])
 def test_settings_out_of_range_are_named(bad, message):
-    assert any(p.startswith(message) for p in HardNegativesConfig(**bad).validate())
+    assert any(p.startswith(message) for p in problems_of(HardNegativesConfig(**bad)))

@@ -17,6 +17,7 @@ from pipeline import imaging, metrics, schema
 from pipeline.errors import InputError, ParamsError
 from pipeline.extract import extract
 from pipeline.frames import ExtractConfig
+from pipeline.limits import problems_of
 from pipeline.models import load_proposer
 from pipeline.proposer import ProposerParams, load_config, proposer_stage
 from pipeline.store import FramesStore, write_table
@@ -58,8 +59,8 @@ def test_params_are_checked():
         from pipeline.params import build
 
         build(ProposerParams, {"input_size": [300, 240]}, "proposer")
-    problems = ProposerParams(splits=["train", "dev"], zoom=[2.0, 1.0], reg_weight=-1).validate()
-    assert len(problems) == 3 and "splits" in problems[0] and "zoom" in problems[1]
+    problems = problems_of(ProposerParams(splits=["train", "dev"], zoom=[2.0, 1.0], reg_weight=-1))
+    assert [p.split(":")[0] for p in problems] == ["splits", "reg_weight", "zoom"]  # field limits, then validate()
 
 
 def _ball_frame(cx, cy, r, h=240, w=320, seed=0):
