@@ -12,6 +12,7 @@ stages:
       - pipeline/inference.py
       - pipeline/kernels
       - pipeline/labelers
+      - pipeline/limits.py
       - pipeline/maml.py
       - pipeline/metrics.py
       - pipeline/models
