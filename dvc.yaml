@@ -424,6 +424,7 @@ stages:
       - pipeline/metrics.py
       - pipeline/plots.py
       - pipeline/report.py
+      - pipeline/reporting
       - pipeline/schema.py
       - pipeline/store.py
     outs:

@@ -13,11 +13,9 @@ paper reports one run per initialisation.
 
 from __future__ import annotations
 
-import html
 import json
 import math
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,6 +25,15 @@ import pyarrow.parquet as pq
 
 from pipeline import metrics, schema, store
 from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
+from pipeline.reporting.document import (
+    Section,
+    Table,
+    escape,
+    relative_src,
+    render_html,
+    section_html,
+    to_markdown,
+)
 
 # The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
 # tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.
@@ -58,82 +65,6 @@ SINGLE_RUN_NOTE = ("The paper reports a single training run per initialisation (
                    "are mean ± half-width of the 95% t-interval over seeds, so a gap between initialisations "
                    "means something only where it exceeds that spread. Loss values are not comparable across "
                    "the two implementations (different loss weighting).")
-
-
-# --------------------------------------------------------------------------------------------- the document
-
-
-@dataclass
-class Table:
-    header: list[str]
-    rows: list[list[str]]
-    caption: str = ""
-
-
-@dataclass
-class Section:
-    title: str
-    blocks: list = field(default_factory=list)  # str paragraphs, Table, ("ul", [items])
-
-    def p(self, text: str) -> Section:
-        self.blocks.append(text)
-        return self
-
-    def table(self, table: Table) -> Section:
-        self.blocks.append(table)
-        return self
-
-    def ul(self, items: list[str]) -> Section:
-        self.blocks.append(("ul", items))
-        return self
-
-
-def to_markdown(title: str, sections: list[Section]) -> str:
-    def cell(text: str) -> str:
-        return str(text).replace("|", "\\|").replace("\n", " ")
-
-    lines = [f"# {title}", ""]
-    for s in sections:
-        lines += [f"## {s.title}", ""]
-        for b in s.blocks:
-            if isinstance(b, Table):
-                if b.caption:
-                    lines += [f"*{b.caption}*", ""]
-                lines.append("| " + " | ".join(cell(h) for h in b.header) + " |")
-                lines.append("|" + "|".join("---" for _ in b.header) + "|")
-                lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in b.rows]
-            elif isinstance(b, tuple):
-                lines += [f"- {item}" for item in b[1]]
-            else:
-                lines.append(b)
-            lines.append("")
-    return "\n".join(lines)
-
-
-def _e(text) -> str:
-    return html.escape(str(text), quote=True)
-
-
-def table_html(t: Table) -> str:
-    out = ["<table>"]
-    if t.caption:
-        out.append(f"<caption>{_e(t.caption)}</caption>")
-    out.append("<thead><tr>" + "".join(f"<th>{_e(h)}</th>" for h in t.header) + "</tr></thead><tbody>")
-    out += ["<tr>" + "".join(f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in t.rows]
-    out.append("</tbody></table>")
-    return "\n".join(out)
-
-
-def section_html(s: Section) -> str:
-    out = [f"<h2>{_e(s.title)}</h2>"]
-    for b in s.blocks:
-        if isinstance(b, Table):
-            out.append(table_html(b))
-        elif isinstance(b, tuple):
-            out.append("<ul>" + "".join(f"<li>{_e(i)}</li>" for i in b[1]) + "</ul>")
-        else:
-            out.append(f"<p>{_e(b)}</p>")
-    return "\n".join(out)
 
 
 # ------------------------------------------------------------------------------------------------ numbers
@@ -884,49 +815,20 @@ def write_gallery(rows: pd.DataFrame, pixels: dict[str, np.ndarray], folder: Pat
 
 
 def gallery_html(title: str, items: list[dict], base: Path, note: str) -> str:
-    out = [f"<h3>{_e(title)}</h3>", f"<p>{_e(note)}</p>"]
+    out = [f"<h3>{escape(title)}</h3>", f"<p>{escape(note)}</p>"]
     if not items:
         out.append("<p>Not available.</p>")
         return "\n".join(out)
     out.append('<div class="gallery">')
     for it in items:
-        src = _rel(it["file"], base)
-        out.append(f'<figure><img src="{_e(src)}" alt="{_e(it["patch_id"])}" title="{_e(it["patch_id"])}">'
-                   f"<figcaption>{_e(it['caption'])}</figcaption></figure>")
+        src = relative_src(it["file"], base)
+        out.append(f'<figure><img src="{escape(src)}" alt="{escape(it["patch_id"])}" title="{escape(it["patch_id"])}">'
+                   f"<figcaption>{escape(it['caption'])}</figcaption></figure>")
     out.append("</div>")
     return "\n".join(out)
 
 
-def _rel(path: Path, base: Path) -> str:
-    return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
-
-
 # ------------------------------------------------------------------------------------------------- the page
-
-_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:1em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:.8em 0;font-size:.85em}th,td{border:1px solid #bbb;padding:3px 7px;
-text-align:right}th:first-child,td:first-child{text-align:left}caption{text-align:left;font-style:italic;
-padding:2px 0}img.plot{max-width:100%;border:1px solid #ddd;margin:.4em 0}.gallery{display:flex;flex-wrap:wrap;
-gap:8px}.gallery figure{margin:0;font-size:.75em;text-align:center}
-.gallery img{image-rendering:pixelated;max-width:400px}.headline li{margin:.2em 0}"""
-
-
-def render_html(title: str, headline_lines: list[str], sections: list[Section], figures: list[tuple[str, Path]],
-                extra_html: list[str], base: Path, lead_html: list[str] = ()) -> str:
-    """The page: headline, the first section, ``lead_html``, the plots, the other sections, ``extra_html``."""
-    body = [f"<h1>{_e(title)}</h1>", '<ul class="headline">'
-            + "".join(f"<li>{_e(line)}</li>" for line in headline_lines) + "</ul>"]
-    body += [section_html(s) for s in sections[:1]]
-    body += list(lead_html)
-    if figures:
-        body.append("<h2>Plots</h2>")
-        for caption, path in figures:
-            body.append(f'<figure><img class="plot" src="{_e(_rel(path, base))}" alt="{_e(caption)}">'
-                        f"<figcaption>{_e(caption)}</figcaption></figure>")
-    body += [section_html(s) for s in sections[1:]]
-    body += extra_html
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
 
 
 def _load_json(path: Path | None) -> dict | None:
@@ -1024,7 +926,7 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                f"shown: the {len(fp_items)} with the highest p. {legend}")
     fn_note = (f"{n_fn} of {int((test['label'] == 1).sum())} ball test patches are false negatives (p < 0.5); "
                f"shown: the {len(fn_items)} with the lowest p. {legend}")
-    extra = [f"<h2>{_e(f'Worst errors of the best model ({best or chr(45)})')}</h2>",
+    extra = [f"<h2>{escape(f'Worst errors of the best model ({best or chr(45)})')}</h2>",
              gallery_html("False positives: no-ball test patches with the highest ball probability", fp_items, base,
                           fp_note),
              gallery_html("False negatives: ball test patches with the lowest ball probability", fn_items, base,

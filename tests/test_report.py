@@ -274,7 +274,8 @@ def test_results_json_round_trip_keeps_nulls(tmp_path):
 
 
 def test_the_candidates_section_lists_radius_bins_and_splits_in_order():
-    from pipeline.report import Table, candidates_section
+    from pipeline.report import candidates_section
+    from pipeline.reporting.document import Table
 
     def cov(value):
         bins = {k: {"balls": 2, "coverage": value, "covered": 1, "wrong_scale": 1, "no_window": 0}
