@@ -34,6 +34,15 @@ from pipeline.reporting.document import (
     section_html,
     to_markdown,
 )
+from pipeline.reporting.results import (
+    as_float,
+    fmt_interval,
+    fmt_number,
+    fraction_keys,
+    init_name,
+    order_inits,
+    per_condition,
+)
 
 # The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
 # tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.
@@ -46,10 +55,6 @@ PAPER_TABLE1 = {
 }
 # The paper's Table 2 ("Comparison of mAP in the IoU range 0.70-0.95", tab:map70-95).
 PAPER_TABLE2 = {"maml": 0.41502, "random": 0.38501}
-# The paper's row names, and its row order (inits not in the paper follow, alphabetically).
-PAPER_NAMES = {"maml": "MAML", "edge": "Edge Detection", "triplet": "Triplet Loss",
-               "colorization": "Colorization (MSE)", "random": "Base Model (Random Init)"}
-INIT_ORDER = ("maml", "edge", "triplet", "colorization", "random")
 METRIC_NAMES = {"loss": "Loss", "accuracy": "Accuracy", "precision": "Precision", "recall": "Recall",
                 "f1": "F1", "iou": "IoU", "ap50": "AP@0.5", "map_70_95": "mAP@0.70-0.95"}
 TABLE_METRICS = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
@@ -70,45 +75,6 @@ SINGLE_RUN_NOTE = ("The paper reports a single training run per initialisation (
 # ------------------------------------------------------------------------------------------------ numbers
 
 
-def _num(x) -> float:
-    """A JSON number (null for NaN, see store.finite) as a float."""
-    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
-
-
-def fmt_interval(iv: dict | None, digits: int = 4, sign: bool = False, n_expected: int | None = None) -> str:
-    """``mean ± half-width`` of an interval dict (metrics.interval); just the mean for n=1;
-    ``(n=k)`` appended when k differs from ``n_expected`` (or always when that is None and k=1)."""
-    if not iv:
-        return "—"
-    mean, hi, n = _num(iv.get("mean")), _num(iv.get("hi")), int(iv.get("n") or 0)
-    if n == 0 or not math.isfinite(mean):
-        return "—"
-    text = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
-    if n >= 2 and math.isfinite(hi):
-        text += f" ± {hi - mean:.{digits}f}"
-    if (n_expected is None and n < 2) or (n_expected is not None and n != n_expected):
-        text += f" (n={n})"
-    return text
-
-
-def _fmt(x, digits: int = 4) -> str:
-    v = _num(x)
-    return f"{v:.{digits}f}" if math.isfinite(v) else "—"
-
-
-def _fraction_keys(results: dict) -> list[str]:
-    return sorted(results.get("summary", {}), key=float)
-
-
-def order_inits(inits) -> list[str]:
-    inits = set(inits)
-    return [i for i in INIT_ORDER if i in inits] + sorted(inits - set(INIT_ORDER))
-
-
-def init_name(init: str) -> str:
-    return PAPER_NAMES.get(init, init)
-
-
 def colour(init: str, inits: list[str]) -> str:
     if init in _COLOURS:
         return _COLOURS[init]
@@ -116,27 +82,12 @@ def colour(init: str, inits: list[str]) -> str:
     return _EXTRA_COLOURS[extra.index(init) % len(_EXTRA_COLOURS)] if init in extra else "black"
 
 
-def per_condition(results: dict, fraction: str) -> dict[str, dict[str, dict[str, dict]]]:
-    """{init: {condition: {"f1": interval, "map_70_95": interval, "n": patches}}} over seeds at ``fraction``."""
-    runs = [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
-    out: dict = {}
-    for init in order_inits({r["init"] for r in runs}):
-        mine = [r for r in runs if r["init"] == init]
-        conditions = sorted({c for r in mine for c in r.get("test", {}).get("per_condition", {})})
-        out[init] = {}
-        for c in conditions:
-            rows = [r["test"]["per_condition"][c] for r in mine if c in r["test"].get("per_condition", {})]
-            out[init][c] = {m: metrics.interval([_num(x.get(m)) for x in rows]) for m in ("f1", "map_70_95")}
-            out[init][c]["n"] = int(rows[0].get("n", 0)) if rows else 0
-    return out
-
-
 # ------------------------------------------------------------------------------------------------ sections
 
 
 def study_sections(results: dict, data_note: str | None = None) -> list[Section]:
     """The sections shared by results.md and index.html."""
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     if not fractions:
         return [Section("Results").p("No evaluated models in results.json.")]
     top = fractions[-1]
@@ -162,13 +113,13 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
         n = int((ours.get("f1") or {}).get("n") or 0)
         row = [init_name(init), str(n) if ours else "—"]
         for m in t1_metrics:
-            row += [_fmt(PAPER_TABLE1.get(init, {}).get(m), 5), fmt_interval(ours.get(m), n_expected=n)]
+            row += [fmt_number(PAPER_TABLE1.get(init, {}).get(m), 5), fmt_interval(ours.get(m), n_expected=n)]
         rows.append(row)
     t1 = Section(f"Table 1: loss, accuracy, F1, IoU (paper vs ours, label fraction {top})")
     t1.table(Table(header, rows, "Paper: one run each (Table 1 of the paper). Ours: test split, mean ± 95% "
                                  "half-width over seeds."))
     gap = PAPER_TABLE1["maml"]["f1"] - PAPER_TABLE1["random"]["f1"]
-    sds = [_num(summary[top][i]["f1"].get("sd")) for i in summary[top]]
+    sds = [as_float(summary[top][i]["f1"].get("sd")) for i in summary[top]]
     sds = [s for s in sds if math.isfinite(s)]
     if sds:
         t1.p(f"The paper's F1 gap MAML − random is {gap:.5f}; our seed-to-seed standard deviation of F1 is "
@@ -179,7 +130,7 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
     for init in order_inits(set(summary[top]) | set(PAPER_TABLE2)):
         ours = summary[top].get(init, {})
         n = int((ours.get("map_70_95") or {}).get("n") or 0)
-        rows.append([init_name(init), str(n) if ours else "—", _fmt(PAPER_TABLE2.get(init), 5),
+        rows.append([init_name(init), str(n) if ours else "—", fmt_number(PAPER_TABLE2.get(init), 5),
                      fmt_interval(ours.get("map_70_95"), n_expected=n)])
     sections.append(Section(f"Table 2: mAP@0.70–0.95 (paper vs ours, label fraction {top})").table(Table(
         ["Model", "seeds", "paper", "ours"], rows,
@@ -249,8 +200,8 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
         items = [f"test patches: {proto.get('test_patches')}", f"ball patches: {proto.get('balls')}",
                  f"random negatives: {proto.get('random_negatives')}",
                  f"hard negatives: {proto.get('hard_negatives')}",
-                 f"negatives per ball: {_fmt(proto.get('negatives_per_ball'), 2)}",
-                 f"hard share of negatives: {_fmt(proto.get('hard_share_of_negatives'), 2)}"]
+                 f"negatives per ball: {fmt_number(proto.get('negatives_per_ball'), 2)}",
+                 f"hard share of negatives: {fmt_number(proto.get('hard_share_of_negatives'), 2)}"]
         items += [f"condition {c}: {n} patches" for c, n in (proto.get("conditions") or {}).items()]
         neg.ul(items)
     else:
@@ -265,8 +216,8 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
     chosen = Section("Model chosen as best")
     if best:
         chosen.p(f"{init_name(best.get('init', '?'))}: run {best.get('run')} ({best.get('checkpoint')}), chosen by "
-                 f"{best.get('chosen_by', 'validation loss')} (mean val loss {_fmt(best.get('mean_val_loss'))}, "
-                 f"this run {_fmt(best.get('val_loss'))}). The test split played no part in the choice.")
+                 f"{best.get('chosen_by', 'validation loss')} (mean val loss {fmt_number(best.get('mean_val_loss'))}, "
+                 f"this run {fmt_number(best.get('val_loss'))}). The test split played no part in the choice.")
     else:
         chosen.p("Not available.")
     sections.append(chosen)
@@ -274,7 +225,7 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
 
 
 def headline(results: dict) -> list[str]:
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     runs = results.get("runs", [])
     proto = results.get("protocol") or {}
     if not fractions:
@@ -309,7 +260,7 @@ def headline_metrics(results: dict, detections: list[dict]) -> dict:
             key = schema.safe_name(str(e.get("name", "detect")))
             out.setdefault("frame_ap50", {})[key] = _finite_or_none(m.get("ap50"))
             out.setdefault("frame_map", {})[key] = _finite_or_none(m.get("map_70_95"))
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     if not fractions:
         return out
     top = fractions[-1]
@@ -349,7 +300,7 @@ def detection_section(entries: list[dict]) -> Section:
         s.p("Per ball radius (px), as COCO's small / medium / large: balls of other sizes, the detections that "
             "find them and unmatched detections of other sizes are left out. AP@0.5 / mAP@0.70–0.95 (balls).")
         s.table(Table(["set", *[f"radius {k} px" for k in bins]],
-                      [[name, *[f"{_fmt(b[k]['ap50'], 3)} / {_fmt(b[k]['map_70_95'], 3)} ({b[k]['balls']})"
+                      [[name, *[f"{fmt_number(b[k]['ap50'], 3)} / {fmt_number(b[k]['map_70_95'], 3)} ({b[k]['balls']})"
                                 if b.get(k, {}).get("balls") else "–" for k in bins]] for name, b in by_radius]))
     return s
 
@@ -381,8 +332,9 @@ def candidates_section(coverage: dict | None) -> Section:
         for name in sorted(by_generator, key=lambda g: g != "learned"):
             c = by_generator[name]
             cells = [c["by_radius"].get(b, {"balls": 0}) for b in bins]
-            rows.append([split, name, f"{c['windows_per_frame']:.1f}", f"{_fmt(c['coverage'], 3)} of {c['balls']}",
-                         *[f"{_fmt(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–" for v in cells],
+            rows.append([split, name, f"{c['windows_per_frame']:.1f}",
+                         f"{fmt_number(c['coverage'], 3)} of {c['balls']}",
+                         *[f"{fmt_number(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–" for v in cells],
                          str(c["wrong_scale"]), str(c["no_window"])])
     return s.table(Table(header, rows))
 
@@ -392,8 +344,8 @@ def detection_headline(entries: list[dict]) -> list[str]:
     for e in entries:
         m = e.get("full_frame")
         if m:
-            lines.append(f"Full-frame ball AP@0.5 {_fmt(m.get('ap50'), 3)}, mAP@0.70–0.95 "
-                         f"{_fmt(m.get('map_70_95'), 3)} on {e['name']} ({m.get('frames', '?')} frames, "
+            lines.append(f"Full-frame ball AP@0.5 {fmt_number(m.get('ap50'), 3)}, mAP@0.70–0.95 "
+                         f"{fmt_number(m.get('map_70_95'), 3)} on {e['name']} ({m.get('frames', '?')} frames, "
                          f"{m.get('balls', '?')} balls).")
     return lines
 
@@ -470,8 +422,8 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
             s.p("No ground truth for these frames: pseudo-label quality not measured.")
         else:
             named = [("all", q.get("ball", {})), *(q.get("per_condition") or {}).items()]
-            rows = [[name, _fmt(r.get("precision"), 3), _fmt(r.get("recall"), 3), str(r.get("tp")), str(r.get("fp")),
-                     str(r.get("fn"))] for name, r in named]
+            rows = [[name, fmt_number(r.get("precision"), 3), fmt_number(r.get("recall"), 3), str(r.get("tp")),
+                     str(r.get("fp")), str(r.get("fn"))] for name, r in named]
             s.table(Table(["condition", "precision", "recall", "TP", "FP", "FN"], rows,
                           f"Ball pseudo-labels against the ground truth (IoU ≥ {q.get('iou')})"))
     out.append(s)
@@ -489,7 +441,8 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
             f"were deleted, unpaired refined ones added. Precision / recall: the pseudo-labels against the refined "
             f"labels at IoU ≥ {audit.get('iou')}.")
         cols = ("pseudo_boxes", "refined_boxes", "kept", "moved", "deleted", "added", "frames_changed")
-        rows = [[c] + [str(v.get(k, "—")) for k in cols] + [_fmt(v.get("precision"), 3), _fmt(v.get("recall"), 3)]
+        rows = [[c] + [str(v.get(k, "—")) for k in cols]
+                + [fmt_number(v.get("precision"), 3), fmt_number(v.get("recall"), 3)]
                 for c, v in (audit.get("classes") or {}).items()]
         s.table(Table(["class", *cols, "precision", "recall"], rows, "Pseudo-labels vs refined labels per class"))
     out.append(s)
@@ -550,12 +503,13 @@ def mean_curve(curves: pd.DataFrame) -> pd.DataFrame:
 
 def label_efficiency(results: dict) -> pd.DataFrame:
     rows = []
-    for f in _fraction_keys(results):
+    for f in fraction_keys(results):
         for init, s in results["summary"][f].items():
             row = {"init": init, "fraction": float(f), "n": int((s.get("f1") or {}).get("n") or 0)}
             for m in ("f1", "map_70_95"):
                 iv = s.get(m) or {}
-                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(iv.get("mean")), _num(iv.get("lo")), _num(iv.get("hi"))
+                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = (as_float(iv.get("mean")), as_float(iv.get("lo")),
+                                                          as_float(iv.get("hi")))
             rows.append(row)
     return pd.DataFrame(rows, columns=["init", "fraction", "n", "f1", "f1_lo", "f1_hi", "map_70_95",
                                        "map_70_95_lo", "map_70_95_hi"])
@@ -583,7 +537,8 @@ def condition_table(results: dict, fraction: str) -> pd.DataFrame:
         for c, v in conds.items():
             row = {"init": init, "condition": c, "patches": v["n"]}
             for m in ("f1", "map_70_95"):
-                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(v[m]["mean"]), _num(v[m]["lo"]), _num(v[m]["hi"])
+                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = (as_float(v[m]["mean"]), as_float(v[m]["lo"]),
+                                                          as_float(v[m]["hi"]))
             rows.append(row)
     return pd.DataFrame(rows, columns=["init", "condition", "patches", "f1", "f1_lo", "f1_hi", "map_70_95",
                                        "map_70_95_lo", "map_70_95_hi"])
@@ -873,7 +828,7 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     preds = store.read_table(predictions, schema.PREDICTIONS)
     html_path = Path(html_path)
     figures_dir = Path(figures_dir) if figures_dir is not None else html_path.parent / "figures"
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     top = fractions[-1] if fractions else "1"
 
     detections = read_detect_metrics(detect_metrics)

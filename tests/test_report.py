@@ -14,6 +14,7 @@ import pytest
 
 from pipeline import report, schema, store
 from pipeline.evaluate import REPORTED, EvaluateResult, _aggregate, write
+from pipeline.reporting.results import order_inits
 
 EVIL = "<script>alert(1)</script>"
 CONDITIONS = ("indoor", EVIL)
@@ -197,8 +198,8 @@ def test_full_frame_detection_comes_first_with_overlays(tmp_path):
         "frame_ap50": {"demo-test-frames": 0.4321}, "frame_map": {"demo-test-frames": 0.1234},
         "best": {"init": best, "f1": round(top[best]["f1"]["mean"], 4), "iou": round(top[best]["iou"]["mean"], 4),
                  "map": round(top[best]["map_70_95"]["mean"], 4)},
-        "f1": {i: round(top[i]["f1"]["mean"], 4) for i in report.order_inits(top)},
-        "f1_50pct": {i: round(low[i]["f1"]["mean"], 4) for i in report.order_inits(low)}}
+        "f1": {i: round(top[i]["f1"]["mean"], 4) for i in order_inits(top)},
+        "f1_50pct": {i: round(low[i]["f1"]["mean"], 4) for i in order_inits(low)}}
     md = result.markdown.read_text(encoding="utf-8")
     headline = md.split("## Headline")[1].split("\n- ")[1]
     assert headline.startswith("Full-frame ball AP@0.5 0.432, mAP@0.70–0.95 0.123 on demo test frames")
@@ -250,15 +251,6 @@ def test_overlays_shown_are_a_mix_of_hits_misses_and_false_positives(tmp_path):
     # Without outcomes (no labels): evenly spread.
     (folder / "frames.csv").unlink()
     assert [it["patch_id"] for it in report.overlay_items([folder], per_folder=4)] == ["f00", "f03", "f06", "f09"]
-
-
-def test_formatting():
-    assert report.fmt_interval({"mean": 0.5, "lo": 0.4, "hi": 0.6, "n": 3}) == "0.5000 ± 0.1000"
-    assert report.fmt_interval({"mean": 0.5, "lo": None, "hi": None, "n": 1}) == "0.5000 (n=1)"
-    assert report.fmt_interval({"mean": 0.5, "lo": 0.4, "hi": 0.6, "n": 3}, n_expected=3) == "0.5000 ± 0.1000"
-    assert report.fmt_interval({"mean": -0.02, "lo": -0.03, "hi": -0.01, "n": 2}, sign=True) == "-0.0200 ± 0.0100"
-    assert report.fmt_interval(None) == "—"
-    assert report.order_inits({"random", "zeta", "maml"}) == ["maml", "random", "zeta"]
 
 
 @pytest.mark.parametrize("xyr", [(0.5, 0.5, 0.25), (math.nan,) * 3, (50.0, -40.0, 1e6)])
