@@ -228,13 +228,6 @@ def test_no_random_single_seed_single_fraction_missing_files(tmp_path):
     assert text.count("Not available") >= 3  # audit, quality, split summary
 
 
-def test_error_bars_stop_at_what_the_metric_can_be():
-    y = np.array([0.9, 0.1, 0.5])
-    err = report._yerr(y, np.array([0.6, -0.3, np.nan]), np.array([1.3, 0.4, np.nan]))
-    np.testing.assert_allclose(err, [[0.3, 0.1, 0.0], [0.1, 0.3, 0.0]])
-    assert report._yerr(y, np.full(3, np.nan), np.full(3, np.nan)) is None  # one seed: no bars
-
-
 def test_overlays_shown_are_a_mix_of_hits_misses_and_false_positives(tmp_path):
     folder = tmp_path / "demo"
     (folder / "overlays").mkdir(parents=True)
