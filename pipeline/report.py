@@ -9,6 +9,10 @@ external CSS or JS; images are PNG files beside it, referenced relatively).
 Every table is built once (:class:`Table`) and rendered both as Markdown and as HTML, so the
 two reports cannot disagree. Ours are mean ± half-width of the 95% t-interval over seeds; the
 paper reports one run per initialisation.
+
+This module holds the report's sections and assembles the page; the parts that stand on their own
+(the document and its rendering, results.json's numbers, plot data, figures, galleries) live in
+the library package ``pipeline.reporting``.
 """
 
 from __future__ import annotations
