@@ -1,5 +1,7 @@
 """The report's figures: error bars within what a metric can be."""
 
+from __future__ import annotations
+
 import numpy as np
 
 from pipeline.reporting import figures

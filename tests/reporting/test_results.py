@@ -1,5 +1,7 @@
 """results.json's numbers as the report writes them, and the initialisations' order."""
 
+from __future__ import annotations
+
 from pipeline.reporting import results
 
 
