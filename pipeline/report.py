@@ -9,24 +9,34 @@ external CSS or JS; images are PNG files beside it, referenced relatively).
 Every table is built once (:class:`Table`) and rendered both as Markdown and as HTML, so the
 two reports cannot disagree. Ours are mean ± half-width of the 95% t-interval over seeds; the
 paper reports one run per initialisation.
+
+This module holds the report's sections and assembles the page; the parts that stand on their own
+(the document and its rendering, results.json's numbers, plot data, figures, galleries) live in
+the library package ``pipeline.reporting``.
 """
 
 from __future__ import annotations
 
-import html
 import json
 import math
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-
-import cv2
-import numpy as np
-import pandas as pd
-import pyarrow.parquet as pq
 
 from pipeline import metrics, schema, store
 from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
+from pipeline.reporting.document import Section, Table, escape, render_html, section_html, to_markdown
+from pipeline.reporting.figures import plot_conditions, plot_label_efficiency, plot_pr, plot_pretext, plot_val_loss
+from pipeline.reporting.galleries import gallery_html, gallery_rows, overlay_items, read_pixels, write_gallery
+from pipeline.reporting.plotdata import condition_table, label_efficiency, load_curves, pr_curves, write_plot_data
+from pipeline.reporting.results import (
+    as_float,
+    fmt_interval,
+    fmt_number,
+    fraction_keys,
+    init_name,
+    order_inits,
+    per_condition,
+)
 
 # The paper's Table 1 ("Comparison on different metrics for the considered pretext task weights",
 # tab:results in ssl-ball-detection.tex): loss, accuracy, F1, IoU of one run per initialisation.
@@ -39,18 +49,11 @@ PAPER_TABLE1 = {
 }
 # The paper's Table 2 ("Comparison of mAP in the IoU range 0.70-0.95", tab:map70-95).
 PAPER_TABLE2 = {"maml": 0.41502, "random": 0.38501}
-# The paper's row names, and its row order (inits not in the paper follow, alphabetically).
-PAPER_NAMES = {"maml": "MAML", "edge": "Edge Detection", "triplet": "Triplet Loss",
-               "colorization": "Colorization (MSE)", "random": "Base Model (Random Init)"}
-INIT_ORDER = ("maml", "edge", "triplet", "colorization", "random")
 METRIC_NAMES = {"loss": "Loss", "accuracy": "Accuracy", "precision": "Precision", "recall": "Recall",
                 "f1": "F1", "iou": "IoU", "ap50": "AP@0.5", "map_70_95": "mAP@0.70-0.95"}
 TABLE_METRICS = ("loss", "accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 DIFF_METRICS = ("loss", "accuracy", "f1", "iou", "map_70_95")
 BEYOND = "†"
-_COLOURS = {"maml": "tab:red", "edge": "tab:blue", "triplet": "tab:green", "colorization": "tab:purple",
-            "random": "tab:gray"}
-_EXTRA_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
 SIMULATED_NOTE = ("The demo pipeline runs on simulated NAO frames (pipeline.simulate), not on the SPQR "
                   "team's dataset: its numbers check the pipeline end to end, they neither confirm nor "
                   "refute the paper's numbers.")
@@ -60,152 +63,12 @@ SINGLE_RUN_NOTE = ("The paper reports a single training run per initialisation (
                    "the two implementations (different loss weighting).")
 
 
-# --------------------------------------------------------------------------------------------- the document
-
-
-@dataclass
-class Table:
-    header: list[str]
-    rows: list[list[str]]
-    caption: str = ""
-
-
-@dataclass
-class Section:
-    title: str
-    blocks: list = field(default_factory=list)  # str paragraphs, Table, ("ul", [items])
-
-    def p(self, text: str) -> Section:
-        self.blocks.append(text)
-        return self
-
-    def table(self, table: Table) -> Section:
-        self.blocks.append(table)
-        return self
-
-    def ul(self, items: list[str]) -> Section:
-        self.blocks.append(("ul", items))
-        return self
-
-
-def to_markdown(title: str, sections: list[Section]) -> str:
-    def cell(text: str) -> str:
-        return str(text).replace("|", "\\|").replace("\n", " ")
-
-    lines = [f"# {title}", ""]
-    for s in sections:
-        lines += [f"## {s.title}", ""]
-        for b in s.blocks:
-            if isinstance(b, Table):
-                if b.caption:
-                    lines += [f"*{b.caption}*", ""]
-                lines.append("| " + " | ".join(cell(h) for h in b.header) + " |")
-                lines.append("|" + "|".join("---" for _ in b.header) + "|")
-                lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in b.rows]
-            elif isinstance(b, tuple):
-                lines += [f"- {item}" for item in b[1]]
-            else:
-                lines.append(b)
-            lines.append("")
-    return "\n".join(lines)
-
-
-def _e(text) -> str:
-    return html.escape(str(text), quote=True)
-
-
-def table_html(t: Table) -> str:
-    out = ["<table>"]
-    if t.caption:
-        out.append(f"<caption>{_e(t.caption)}</caption>")
-    out.append("<thead><tr>" + "".join(f"<th>{_e(h)}</th>" for h in t.header) + "</tr></thead><tbody>")
-    out += ["<tr>" + "".join(f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in t.rows]
-    out.append("</tbody></table>")
-    return "\n".join(out)
-
-
-def section_html(s: Section) -> str:
-    out = [f"<h2>{_e(s.title)}</h2>"]
-    for b in s.blocks:
-        if isinstance(b, Table):
-            out.append(table_html(b))
-        elif isinstance(b, tuple):
-            out.append("<ul>" + "".join(f"<li>{_e(i)}</li>" for i in b[1]) + "</ul>")
-        else:
-            out.append(f"<p>{_e(b)}</p>")
-    return "\n".join(out)
-
-
-# ------------------------------------------------------------------------------------------------ numbers
-
-
-def _num(x) -> float:
-    """A JSON number (null for NaN, see store.finite) as a float."""
-    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
-
-
-def fmt_interval(iv: dict | None, digits: int = 4, sign: bool = False, n_expected: int | None = None) -> str:
-    """``mean ± half-width`` of an interval dict (metrics.interval); just the mean for n=1;
-    ``(n=k)`` appended when k differs from ``n_expected`` (or always when that is None and k=1)."""
-    if not iv:
-        return "—"
-    mean, hi, n = _num(iv.get("mean")), _num(iv.get("hi")), int(iv.get("n") or 0)
-    if n == 0 or not math.isfinite(mean):
-        return "—"
-    text = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
-    if n >= 2 and math.isfinite(hi):
-        text += f" ± {hi - mean:.{digits}f}"
-    if (n_expected is None and n < 2) or (n_expected is not None and n != n_expected):
-        text += f" (n={n})"
-    return text
-
-
-def _fmt(x, digits: int = 4) -> str:
-    v = _num(x)
-    return f"{v:.{digits}f}" if math.isfinite(v) else "—"
-
-
-def _fraction_keys(results: dict) -> list[str]:
-    return sorted(results.get("summary", {}), key=float)
-
-
-def order_inits(inits) -> list[str]:
-    inits = set(inits)
-    return [i for i in INIT_ORDER if i in inits] + sorted(inits - set(INIT_ORDER))
-
-
-def init_name(init: str) -> str:
-    return PAPER_NAMES.get(init, init)
-
-
-def colour(init: str, inits: list[str]) -> str:
-    if init in _COLOURS:
-        return _COLOURS[init]
-    extra = [i for i in inits if i not in _COLOURS]
-    return _EXTRA_COLOURS[extra.index(init) % len(_EXTRA_COLOURS)] if init in extra else "black"
-
-
-def per_condition(results: dict, fraction: str) -> dict[str, dict[str, dict[str, dict]]]:
-    """{init: {condition: {"f1": interval, "map_70_95": interval, "n": patches}}} over seeds at ``fraction``."""
-    runs = [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
-    out: dict = {}
-    for init in order_inits({r["init"] for r in runs}):
-        mine = [r for r in runs if r["init"] == init]
-        conditions = sorted({c for r in mine for c in r.get("test", {}).get("per_condition", {})})
-        out[init] = {}
-        for c in conditions:
-            rows = [r["test"]["per_condition"][c] for r in mine if c in r["test"].get("per_condition", {})]
-            out[init][c] = {m: metrics.interval([_num(x.get(m)) for x in rows]) for m in ("f1", "map_70_95")}
-            out[init][c]["n"] = int(rows[0].get("n", 0)) if rows else 0
-    return out
-
-
 # ------------------------------------------------------------------------------------------------ sections
 
 
 def study_sections(results: dict, data_note: str | None = None) -> list[Section]:
     """The sections shared by results.md and index.html."""
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     if not fractions:
         return [Section("Results").p("No evaluated models in results.json.")]
     top = fractions[-1]
@@ -231,13 +94,13 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
         n = int((ours.get("f1") or {}).get("n") or 0)
         row = [init_name(init), str(n) if ours else "—"]
         for m in t1_metrics:
-            row += [_fmt(PAPER_TABLE1.get(init, {}).get(m), 5), fmt_interval(ours.get(m), n_expected=n)]
+            row += [fmt_number(PAPER_TABLE1.get(init, {}).get(m), 5), fmt_interval(ours.get(m), n_expected=n)]
         rows.append(row)
     t1 = Section(f"Table 1: loss, accuracy, F1, IoU (paper vs ours, label fraction {top})")
     t1.table(Table(header, rows, "Paper: one run each (Table 1 of the paper). Ours: test split, mean ± 95% "
                                  "half-width over seeds."))
     gap = PAPER_TABLE1["maml"]["f1"] - PAPER_TABLE1["random"]["f1"]
-    sds = [_num(summary[top][i]["f1"].get("sd")) for i in summary[top]]
+    sds = [as_float(summary[top][i]["f1"].get("sd")) for i in summary[top]]
     sds = [s for s in sds if math.isfinite(s)]
     if sds:
         t1.p(f"The paper's F1 gap MAML − random is {gap:.5f}; our seed-to-seed standard deviation of F1 is "
@@ -248,7 +111,7 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
     for init in order_inits(set(summary[top]) | set(PAPER_TABLE2)):
         ours = summary[top].get(init, {})
         n = int((ours.get("map_70_95") or {}).get("n") or 0)
-        rows.append([init_name(init), str(n) if ours else "—", _fmt(PAPER_TABLE2.get(init), 5),
+        rows.append([init_name(init), str(n) if ours else "—", fmt_number(PAPER_TABLE2.get(init), 5),
                      fmt_interval(ours.get("map_70_95"), n_expected=n)])
     sections.append(Section(f"Table 2: mAP@0.70–0.95 (paper vs ours, label fraction {top})").table(Table(
         ["Model", "seeds", "paper", "ours"], rows,
@@ -318,8 +181,8 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
         items = [f"test patches: {proto.get('test_patches')}", f"ball patches: {proto.get('balls')}",
                  f"random negatives: {proto.get('random_negatives')}",
                  f"hard negatives: {proto.get('hard_negatives')}",
-                 f"negatives per ball: {_fmt(proto.get('negatives_per_ball'), 2)}",
-                 f"hard share of negatives: {_fmt(proto.get('hard_share_of_negatives'), 2)}"]
+                 f"negatives per ball: {fmt_number(proto.get('negatives_per_ball'), 2)}",
+                 f"hard share of negatives: {fmt_number(proto.get('hard_share_of_negatives'), 2)}"]
         items += [f"condition {c}: {n} patches" for c, n in (proto.get("conditions") or {}).items()]
         neg.ul(items)
     else:
@@ -334,8 +197,8 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
     chosen = Section("Model chosen as best")
     if best:
         chosen.p(f"{init_name(best.get('init', '?'))}: run {best.get('run')} ({best.get('checkpoint')}), chosen by "
-                 f"{best.get('chosen_by', 'validation loss')} (mean val loss {_fmt(best.get('mean_val_loss'))}, "
-                 f"this run {_fmt(best.get('val_loss'))}). The test split played no part in the choice.")
+                 f"{best.get('chosen_by', 'validation loss')} (mean val loss {fmt_number(best.get('mean_val_loss'))}, "
+                 f"this run {fmt_number(best.get('val_loss'))}). The test split played no part in the choice.")
     else:
         chosen.p("Not available.")
     sections.append(chosen)
@@ -343,7 +206,7 @@ def study_sections(results: dict, data_note: str | None = None) -> list[Section]
 
 
 def headline(results: dict) -> list[str]:
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     runs = results.get("runs", [])
     proto = results.get("protocol") or {}
     if not fractions:
@@ -378,7 +241,7 @@ def headline_metrics(results: dict, detections: list[dict]) -> dict:
             key = schema.safe_name(str(e.get("name", "detect")))
             out.setdefault("frame_ap50", {})[key] = _finite_or_none(m.get("ap50"))
             out.setdefault("frame_map", {})[key] = _finite_or_none(m.get("map_70_95"))
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     if not fractions:
         return out
     top = fractions[-1]
@@ -418,7 +281,7 @@ def detection_section(entries: list[dict]) -> Section:
         s.p("Per ball radius (px), as COCO's small / medium / large: balls of other sizes, the detections that "
             "find them and unmatched detections of other sizes are left out. AP@0.5 / mAP@0.70–0.95 (balls).")
         s.table(Table(["set", *[f"radius {k} px" for k in bins]],
-                      [[name, *[f"{_fmt(b[k]['ap50'], 3)} / {_fmt(b[k]['map_70_95'], 3)} ({b[k]['balls']})"
+                      [[name, *[f"{fmt_number(b[k]['ap50'], 3)} / {fmt_number(b[k]['map_70_95'], 3)} ({b[k]['balls']})"
                                 if b.get(k, {}).get("balls") else "–" for k in bins]] for name, b in by_radius]))
     return s
 
@@ -450,8 +313,9 @@ def candidates_section(coverage: dict | None) -> Section:
         for name in sorted(by_generator, key=lambda g: g != "learned"):
             c = by_generator[name]
             cells = [c["by_radius"].get(b, {"balls": 0}) for b in bins]
-            rows.append([split, name, f"{c['windows_per_frame']:.1f}", f"{_fmt(c['coverage'], 3)} of {c['balls']}",
-                         *[f"{_fmt(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–" for v in cells],
+            rows.append([split, name, f"{c['windows_per_frame']:.1f}",
+                         f"{fmt_number(c['coverage'], 3)} of {c['balls']}",
+                         *[f"{fmt_number(v['coverage'], 3)} of {v['balls']}" if v["balls"] else "–" for v in cells],
                          str(c["wrong_scale"]), str(c["no_window"])])
     return s.table(Table(header, rows))
 
@@ -461,67 +325,10 @@ def detection_headline(entries: list[dict]) -> list[str]:
     for e in entries:
         m = e.get("full_frame")
         if m:
-            lines.append(f"Full-frame ball AP@0.5 {_fmt(m.get('ap50'), 3)}, mAP@0.70–0.95 "
-                         f"{_fmt(m.get('map_70_95'), 3)} on {e['name']} ({m.get('frames', '?')} frames, "
+            lines.append(f"Full-frame ball AP@0.5 {fmt_number(m.get('ap50'), 3)}, mAP@0.70–0.95 "
+                         f"{fmt_number(m.get('map_70_95'), 3)} on {e['name']} ({m.get('frames', '?')} frames, "
                          f"{m.get('balls', '?')} balls).")
     return lines
-
-
-def overlay_items(folders: list[Path], per_folder: int = 6) -> list[dict]:
-    """Up to ``per_folder`` overlay PNGs of each detect output folder. Where its frames.csv has
-    the labelled outcome of each frame: a mix, in turn a frame with a hit, a miss and a false
-    positive (each kind spread over the frames), then any; else evenly spread over its frames."""
-    items = []
-    for folder in folders:
-        folder = Path(folder)
-        files = {f.stem: f for f in sorted((folder / "overlays").glob("*.png"))}
-        if not files:
-            continue
-        outcomes = _frame_outcomes(folder / "frames.csv", files)
-        if outcomes is None:
-            step = max(1, len(files) // per_folder)
-            chosen = list(files)[::step][:per_folder]
-        else:
-            kinds = [outcomes.index[outcomes["hits"] > 0], outcomes.index[outcomes["misses"] > 0],
-                     outcomes.index[outcomes["false_positives"] > 0], outcomes.index]
-            queues = [list(_spread(list(k), per_folder)) for k in kinds]
-            chosen = []
-            while len(chosen) < min(per_folder, len(outcomes)) and any(queues):
-                for queue in queues:
-                    while queue and queue[0] in chosen:
-                        queue.pop(0)
-                    if queue and len(chosen) < per_folder:
-                        chosen.append(queue.pop(0))
-        for stem in chosen:
-            caption = f"{folder.name}: {stem}"
-            if outcomes is not None and stem in outcomes.index:
-                o = outcomes.loc[stem]
-                caption += (f" ({_count(o['hits'], 'hit')}, {_count(o['misses'], 'miss', 'misses')}, "
-                            f"{_count(o['false_positives'], 'false positive')})")
-            items.append({"file": files[stem], "patch_id": stem, "caption": caption})
-    return items
-
-
-def _frame_outcomes(frames_csv: Path, files: dict) -> pd.DataFrame | None:
-    """The labelled frames' hits / misses / false positives of a detect folder that have an overlay."""
-    try:
-        table = pd.read_csv(frames_csv, dtype={"frame_id": str})
-    except (OSError, ValueError):
-        return None
-    if not {"hits", "misses", "false_positives"} <= set(table.columns):
-        return None
-    table = table.dropna(subset=["hits"])
-    table = table[table["frame_id"].isin(files)]
-    return table.set_index("frame_id")[["hits", "misses", "false_positives"]].astype(int) if len(table) else None
-
-
-def _spread(ids: list, n: int) -> list:
-    """Up to ``n`` of ``ids``, evenly spaced (the first, then every len/n-th)."""
-    return ids[::max(1, len(ids) // n)][:n] if ids else []
-
-
-def _count(n, one: str, many: str | None = None) -> str:
-    return f"{int(n)} {one if int(n) == 1 else many or one + 's'}"
 
 
 def stage_sections(audit: dict | None, quality: dict | None, split: dict | None) -> list[Section]:
@@ -539,8 +346,8 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
             s.p("No ground truth for these frames: pseudo-label quality not measured.")
         else:
             named = [("all", q.get("ball", {})), *(q.get("per_condition") or {}).items()]
-            rows = [[name, _fmt(r.get("precision"), 3), _fmt(r.get("recall"), 3), str(r.get("tp")), str(r.get("fp")),
-                     str(r.get("fn"))] for name, r in named]
+            rows = [[name, fmt_number(r.get("precision"), 3), fmt_number(r.get("recall"), 3), str(r.get("tp")),
+                     str(r.get("fp")), str(r.get("fn"))] for name, r in named]
             s.table(Table(["condition", "precision", "recall", "TP", "FP", "FN"], rows,
                           f"Ball pseudo-labels against the ground truth (IoU ≥ {q.get('iou')})"))
     out.append(s)
@@ -558,7 +365,8 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
             f"were deleted, unpaired refined ones added. Precision / recall: the pseudo-labels against the refined "
             f"labels at IoU ≥ {audit.get('iou')}.")
         cols = ("pseudo_boxes", "refined_boxes", "kept", "moved", "deleted", "added", "frames_changed")
-        rows = [[c] + [str(v.get(k, "—")) for k in cols] + [_fmt(v.get("precision"), 3), _fmt(v.get("recall"), 3)]
+        rows = [[c] + [str(v.get(k, "—")) for k in cols]
+                + [fmt_number(v.get("precision"), 3), fmt_number(v.get("recall"), 3)]
                 for c, v in (audit.get("classes") or {}).items()]
         s.table(Table(["class", *cols, "precision", "recall"], rows, "Pseudo-labels vs refined labels per class"))
     out.append(s)
@@ -579,354 +387,7 @@ def stage_sections(audit: dict | None, quality: dict | None, split: dict | None)
     return out
 
 
-# -------------------------------------------------------------------------------------------- plot data
-
-
-def runs_at(results: dict, fraction: str) -> list[dict]:
-    return [r for r in results.get("runs", []) if f"{float(r['fraction']):g}" == fraction]
-
-
-def load_curves(results: dict, curves_dir: Path | None, fraction: str) -> pd.DataFrame:
-    """Long table (init, seed, run, epoch, val_loss) of the runs at ``fraction`` whose CSV exists
-    (``curves_dir/<init>-<seed>/<run>.csv``, else any ``curves_dir/*/<run>.csv``)."""
-    frames = []
-    for r in runs_at(results, fraction) if curves_dir is not None else []:
-        path = Path(curves_dir) / f"{r['init']}-{r['seed']}" / f"{r['run']}.csv"
-        if not path.is_file():
-            found = sorted(Path(curves_dir).glob(f"*/{r['run']}.csv"))
-            if not found:
-                continue
-            path = found[0]
-        c = pd.read_csv(path)
-        if {"epoch", "val_loss"} <= set(c.columns):
-            frames.append(pd.DataFrame({"init": r["init"], "seed": int(r["seed"]), "run": r["run"],
-                                        "epoch": c["epoch"].astype(int), "val_loss": c["val_loss"].astype(float)}))
-    if not frames:
-        return pd.DataFrame(columns=["init", "seed", "run", "epoch", "val_loss"])
-    return pd.concat(frames, ignore_index=True)
-
-
-def mean_curve(curves: pd.DataFrame) -> pd.DataFrame:
-    """Per-init mean val loss over seeds, at the epochs every seed of that init reached."""
-    out = []
-    for init, g in curves.groupby("init", sort=False):
-        last = g.groupby("seed")["epoch"].max().min()
-        m = g[g["epoch"] <= last].groupby("epoch", as_index=False)["val_loss"].mean()
-        out.append(m.assign(init=init))
-    return (pd.concat(out, ignore_index=True)[["init", "epoch", "val_loss"]] if out
-            else pd.DataFrame(columns=["init", "epoch", "val_loss"]))
-
-
-def label_efficiency(results: dict) -> pd.DataFrame:
-    rows = []
-    for f in _fraction_keys(results):
-        for init, s in results["summary"][f].items():
-            row = {"init": init, "fraction": float(f), "n": int((s.get("f1") or {}).get("n") or 0)}
-            for m in ("f1", "map_70_95"):
-                iv = s.get(m) or {}
-                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(iv.get("mean")), _num(iv.get("lo")), _num(iv.get("hi"))
-            rows.append(row)
-    return pd.DataFrame(rows, columns=["init", "fraction", "n", "f1", "f1_lo", "f1_hi", "map_70_95",
-                                       "map_70_95_lo", "map_70_95_hi"])
-
-
-def pr_curves(predictions: pd.DataFrame, fraction: float, max_points: int = 1000) -> pd.DataFrame:
-    """Precision-recall per init from the pooled test predictions of its seeds at ``fraction``."""
-    test = predictions[(predictions["split"] == "test") & np.isclose(predictions["fraction"].astype(float), fraction)]
-    out = []
-    for init in order_inits(test["init"].unique()):
-        g = test[test["init"] == init]
-        precision, recall, thresholds = metrics.precision_recall_curve(g["prob"].to_numpy(), g["label"].to_numpy())
-        if len(precision) > max_points:
-            keep = np.unique(np.linspace(0, len(precision) - 1, max_points).round().astype(int))
-            precision, recall, thresholds = precision[keep], recall[keep], thresholds[keep]
-        out.append(pd.DataFrame({"init": init, "recall": recall, "precision": precision, "threshold": thresholds,
-                                 "seeds": g["seed"].nunique()}))
-    return (pd.concat(out, ignore_index=True) if out
-            else pd.DataFrame(columns=["init", "recall", "precision", "threshold", "seeds"]))
-
-
-def condition_table(results: dict, fraction: str) -> pd.DataFrame:
-    rows = []
-    for init, conds in per_condition(results, fraction).items():
-        for c, v in conds.items():
-            row = {"init": init, "condition": c, "patches": v["n"]}
-            for m in ("f1", "map_70_95"):
-                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = _num(v[m]["mean"]), _num(v[m]["lo"]), _num(v[m]["hi"])
-            rows.append(row)
-    return pd.DataFrame(rows, columns=["init", "condition", "patches", "f1", "f1_lo", "f1_hi", "map_70_95",
-                                       "map_70_95_lo", "map_70_95_hi"])
-
-
-def _write_csv(path: Path, df: pd.DataFrame) -> None:
-    with store.atomic_file(path, "w") as f:
-        df.to_csv(f, index=False, float_format="%.6g")
-
-
-def write_plot_data(plots_dir: Path, curves: pd.DataFrame, efficiency: pd.DataFrame, pr: pd.DataFrame,
-                    conditions: pd.DataFrame) -> list[Path]:
-    """Long tables for any tool, plus one file per init in sub-folders (``val_loss/<init>.csv``,
-    ``label_efficiency/<init>.csv``, ``pr/<init>.csv``) for dvc's multi-file plots, one line per file."""
-    plots_dir = Path(plots_dir)
-    written = []
-    for name, df in (("val_loss.csv", curves), ("label_efficiency.csv", efficiency), ("pr.csv", pr),
-                     ("per_condition.csv", conditions)):
-        _write_csv(plots_dir / name, df)
-        written.append(plots_dir / name)
-    per_init = {"val_loss": (mean_curve(curves), ["epoch", "val_loss"]),
-                "label_efficiency": (efficiency, ["fraction", "f1", "map_70_95"]),
-                "pr": (pr, ["recall", "precision", "threshold"])}
-    for folder, (df, cols) in per_init.items():
-        d = plots_dir / folder
-        for old in d.glob("*.csv") if d.is_dir() else []:
-            if old.stem not in set(df["init"]):
-                old.unlink()  # an init no longer in the study must not linger in dvc plots
-        for init, g in df.groupby("init", sort=False):
-            _write_csv(d / f"{schema.safe_name(init)}.csv", g[cols])
-            written.append(d / f"{schema.safe_name(init)}.csv")
-    return written
-
-
-# ------------------------------------------------------------------------------------------------- figures
-
-
-def _no_data(ax, text: str = "no data") -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes)
-
-
-def _yerr(y, lo, hi, bounds=(0.0, 1.0)):
-    """Error bars from an interval, clipped to ``bounds`` (a t-interval over three seeds can
-    reach past what F1 or AP can be); None where no interval exists (a single seed)."""
-    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
-        return None
-    lo, hi = np.clip(lo, *bounds), np.clip(hi, *bounds)
-    return np.vstack([np.where(np.isfinite(lo), np.maximum(y - lo, 0), 0),
-                      np.where(np.isfinite(hi), np.maximum(hi - y, 0), 0)])
-
-
-def plot_val_loss(curves: pd.DataFrame, path: Path, fraction: str) -> None:
-    from pipeline import plots
-
-    fig, ax = plots.plt.subplots(figsize=(7, 4))
-    inits = order_inits(curves["init"].unique())
-    means = mean_curve(curves)
-    for init in inits:
-        c = colour(init, inits)
-        for _, g in curves[curves["init"] == init].groupby("seed"):
-            ax.plot(g["epoch"], g["val_loss"], color=c, linewidth=0.8, alpha=0.45)
-        m = means[means["init"] == init]
-        n = curves.loc[curves["init"] == init, "seed"].nunique()
-        ax.plot(m["epoch"], m["val_loss"], color=c, linewidth=2.4, label=f"{init_name(init)} (n={n})")
-    if not inits:
-        _no_data(ax, "no per-epoch curves found")
-    else:
-        ax.legend(fontsize=8)
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("validation loss")
-    ax.set_title(f"Validation loss per initialisation (label fraction {fraction}; thin: seeds, bold: mean)")
-    plots.save(fig, path)
-
-
-def plot_label_efficiency(eff: pd.DataFrame, path: Path) -> None:
-    from pipeline import plots
-
-    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
-    inits = order_inits(eff["init"].unique())
-    for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
-        for k, init in enumerate(inits):
-            g = eff[eff["init"] == init].sort_values("fraction")
-            x = g["fraction"].to_numpy() * (1 + 0.03 * (k - (len(inits) - 1) / 2))  # keep bars apart
-            y = g[m].to_numpy()
-            lo, hi = g[f"{m}_lo"].to_numpy(), g[f"{m}_hi"].to_numpy()
-            err = _yerr(y, lo, hi)
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color=colour(init, inits), label=init_name(init))
-        if len(eff) and eff["fraction"].min() > 0:
-            ax.set_xscale("log")
-        ax.set_xlabel("labelled fraction of the train split")
-        ax.set_ylabel(label)
-        if inits:
-            ax.legend(fontsize=8)
-        else:
-            _no_data(ax)
-        ax.set_ylim(0, 1.02)
-    fig.suptitle("Label efficiency (mean and 95% interval over seeds, clipped to [0, 1])")
-    plots.save(fig, path)
-
-
-def plot_pr(pr: pd.DataFrame, path: Path, fraction: str) -> None:
-    from pipeline import plots
-
-    fig, ax = plots.plt.subplots(figsize=(5.5, 5))
-    inits = order_inits(pr["init"].unique())
-    for init in inits:
-        g = pr[pr["init"] == init]
-        ax.step(g["recall"], g["precision"], where="post", color=colour(init, inits),
-                label=f"{init_name(init)} ({int(g['seeds'].iloc[0])} seeds pooled)")
-    if inits:
-        ax.legend(fontsize=8)
-    else:
-        _no_data(ax)
-    ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_title(f"Ball vs no ball, test patches (label fraction {fraction})")
-    plots.save(fig, path)
-
-
-def plot_conditions(cond: pd.DataFrame, path: Path, fraction: str) -> None:
-    from pipeline import plots
-
-    fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
-    inits = order_inits(cond["init"].unique())
-    conditions = sorted(cond["condition"].unique())
-    width = 0.8 / max(len(inits), 1)
-    for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
-        for k, init in enumerate(inits):
-            g = cond[cond["init"] == init].set_index("condition").reindex(conditions)
-            y = g[m].to_numpy(float)
-            lo, hi = g[f"{m}_lo"].to_numpy(float), g[f"{m}_hi"].to_numpy(float)
-            err = _yerr(y, lo, hi)
-            ax.bar(np.arange(len(conditions)) + (k - (len(inits) - 1) / 2) * width, np.nan_to_num(y), width,
-                   yerr=err, capsize=2, color=colour(init, inits), label=init_name(init))
-        ax.set_xticks(np.arange(len(conditions)), conditions, rotation=15)
-        ax.set_ylabel(label)
-        ax.set_ylim(0, 1.02)
-        if inits:
-            ax.legend(fontsize=7)
-        else:
-            _no_data(ax)
-    fig.suptitle(f"Per condition (label fraction {fraction}; mean and 95% interval over seeds, clipped to [0, 1])")
-    plots.save(fig, path)
-
-
-def plot_pretext(pretext_dir: Path, path: Path) -> bool:
-    from pipeline import plots
-
-    files = sorted(Path(pretext_dir).glob("*.csv"))
-    curves = [(f.stem, pd.read_csv(f)) for f in files]
-    curves = [(n, c) for n, c in curves if {"epoch", "val_loss"} <= set(c.columns)]
-    if not curves:
-        return False
-    fig, ax = plots.plt.subplots(figsize=(6, 3.5))
-    for name, c in curves:
-        ax.plot(c["epoch"], c["val_loss"], label=name)
-    ax.set_yscale("log")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("pretext validation loss")
-    ax.legend(fontsize=8)
-    plots.save(fig, path)
-    return True
-
-
-# ------------------------------------------------------------------------------------------------ galleries
-
-
-def gallery_rows(predictions: pd.DataFrame, run: str, per_gallery: int = 12) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(highest-prob no-ball test patches, lowest-prob ball test patches) of ``run``."""
-    test = predictions[(predictions["run"] == run) & (predictions["split"] == "test")]
-    fp = test[test["label"] == 0].sort_values(["prob", "patch_id"], ascending=[False, True]).head(per_gallery)
-    fn = test[test["label"] == 1].sort_values(["prob", "patch_id"]).head(per_gallery)
-    return fp, fn
-
-
-def read_pixels(splits_dir: Path, patch_ids: list[str]) -> dict[str, np.ndarray]:
-    if not patch_ids:
-        return {}
-    path = Path(splits_dir) / "patches.parquet"
-    table = pq.read_table(path, columns=["patch_id", "size", "pixels"], filters=[("patch_id", "in", list(patch_ids))])
-    d = table.to_pydict()
-    return {p: np.frombuffer(px, np.uint8).reshape(s, s, 3) for p, s, px in zip(d["patch_id"], d["size"], d["pixels"])}
-
-
-def _circle(img: np.ndarray, xyr, rgb: tuple[int, int, int]) -> None:
-    x, y, r = (float(v) for v in xyr)
-    if not all(math.isfinite(v) for v in (x, y, r)):
-        return
-    side = img.shape[0]
-    cx, cy = x * side, y * side
-    rr = min(max(r * side, 1.0), 4.0 * side)
-    if abs(cx) > 8 * side or abs(cy) > 8 * side:
-        return
-    # shift=4: centre and radius in 1/16 pixels
-    cv2.circle(img, (int(round(cx * 16)), int(round(cy * 16))), int(round(rr * 16)), rgb, 1, cv2.LINE_AA, 4)
-
-
-def draw_patch(rgb: np.ndarray, true_xyr, pred_xyr, zoom: int = 4) -> np.ndarray:
-    """The patch upscaled ``zoom`` times (nearest), predicted circle red, true circle green."""
-    big = np.ascontiguousarray(cv2.resize(rgb, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST))
-    _circle(big, true_xyr, (0, 255, 0))
-    _circle(big, pred_xyr, (255, 0, 0))
-    return big
-
-
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError(f"could not encode {path}")
-    with store.atomic_file(path) as f:
-        f.write(buf.tobytes())
-
-
-def write_gallery(rows: pd.DataFrame, pixels: dict[str, np.ndarray], folder: Path, prefix: str,
-                  zoom: int = 4) -> list[dict]:
-    """One PNG per patch in ``folder``; returns [{file, caption, patch_id}]."""
-    items = []
-    for k, r in enumerate(rows.itertuples(index=False)):
-        if r.patch_id not in pixels:
-            continue
-        img = draw_patch(pixels[r.patch_id], (r.x, r.y, r.r), (r.px, r.py, r.pr), zoom)
-        path = Path(folder) / f"{prefix}-{k:02d}.png"
-        _write_png(path, img)
-        items.append({"file": path, "patch_id": r.patch_id,
-                      "caption": f"p={float(r.prob):.3f} · {r.condition} · {r.kind}"})
-    return items
-
-
-def gallery_html(title: str, items: list[dict], base: Path, note: str) -> str:
-    out = [f"<h3>{_e(title)}</h3>", f"<p>{_e(note)}</p>"]
-    if not items:
-        out.append("<p>Not available.</p>")
-        return "\n".join(out)
-    out.append('<div class="gallery">')
-    for it in items:
-        src = _rel(it["file"], base)
-        out.append(f'<figure><img src="{_e(src)}" alt="{_e(it["patch_id"])}" title="{_e(it["patch_id"])}">'
-                   f"<figcaption>{_e(it['caption'])}</figcaption></figure>")
-    out.append("</div>")
-    return "\n".join(out)
-
-
-def _rel(path: Path, base: Path) -> str:
-    return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
-
-
 # ------------------------------------------------------------------------------------------------- the page
-
-_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:1em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:.8em 0;font-size:.85em}th,td{border:1px solid #bbb;padding:3px 7px;
-text-align:right}th:first-child,td:first-child{text-align:left}caption{text-align:left;font-style:italic;
-padding:2px 0}img.plot{max-width:100%;border:1px solid #ddd;margin:.4em 0}.gallery{display:flex;flex-wrap:wrap;
-gap:8px}.gallery figure{margin:0;font-size:.75em;text-align:center}
-.gallery img{image-rendering:pixelated;max-width:400px}.headline li{margin:.2em 0}"""
-
-
-def render_html(title: str, headline_lines: list[str], sections: list[Section], figures: list[tuple[str, Path]],
-                extra_html: list[str], base: Path, lead_html: list[str] = ()) -> str:
-    """The page: headline, the first section, ``lead_html``, the plots, the other sections, ``extra_html``."""
-    body = [f"<h1>{_e(title)}</h1>", '<ul class="headline">'
-            + "".join(f"<li>{_e(line)}</li>" for line in headline_lines) + "</ul>"]
-    body += [section_html(s) for s in sections[:1]]
-    body += list(lead_html)
-    if figures:
-        body.append("<h2>Plots</h2>")
-        for caption, path in figures:
-            body.append(f'<figure><img class="plot" src="{_e(_rel(path, base))}" alt="{_e(caption)}">'
-                        f"<figcaption>{_e(caption)}</figcaption></figure>")
-    body += [section_html(s) for s in sections[1:]]
-    body += extra_html
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
 
 
 def _load_json(path: Path | None) -> dict | None:
@@ -971,7 +432,7 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
     preds = store.read_table(predictions, schema.PREDICTIONS)
     html_path = Path(html_path)
     figures_dir = Path(figures_dir) if figures_dir is not None else html_path.parent / "figures"
-    fractions = _fraction_keys(results)
+    fractions = fraction_keys(results)
     top = fractions[-1] if fractions else "1"
 
     detections = read_detect_metrics(detect_metrics)
@@ -1024,7 +485,7 @@ def write_report(results_json: Path, predictions: Path, splits_dir: Path, curves
                f"shown: the {len(fp_items)} with the highest p. {legend}")
     fn_note = (f"{n_fn} of {int((test['label'] == 1).sum())} ball test patches are false negatives (p < 0.5); "
                f"shown: the {len(fn_items)} with the lowest p. {legend}")
-    extra = [f"<h2>{_e(f'Worst errors of the best model ({best or chr(45)})')}</h2>",
+    extra = [f"<h2>{escape(f'Worst errors of the best model ({best or chr(45)})')}</h2>",
              gallery_html("False positives: no-ball test patches with the highest ball probability", fp_items, base,
                           fp_note),
              gallery_html("False negatives: ball test patches with the lowest ball probability", fn_items, base,

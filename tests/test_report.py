@@ -10,10 +10,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
-import pytest
 
 from pipeline import report, schema, store
 from pipeline.evaluate import REPORTED, EvaluateResult, _aggregate, write
+from pipeline.reporting.results import order_inits
 
 EVIL = "<script>alert(1)</script>"
 CONDITIONS = ("indoor", EVIL)
@@ -197,8 +197,8 @@ def test_full_frame_detection_comes_first_with_overlays(tmp_path):
         "frame_ap50": {"demo-test-frames": 0.4321}, "frame_map": {"demo-test-frames": 0.1234},
         "best": {"init": best, "f1": round(top[best]["f1"]["mean"], 4), "iou": round(top[best]["iou"]["mean"], 4),
                  "map": round(top[best]["map_70_95"]["mean"], 4)},
-        "f1": {i: round(top[i]["f1"]["mean"], 4) for i in report.order_inits(top)},
-        "f1_50pct": {i: round(low[i]["f1"]["mean"], 4) for i in report.order_inits(low)}}
+        "f1": {i: round(top[i]["f1"]["mean"], 4) for i in order_inits(top)},
+        "f1_50pct": {i: round(low[i]["f1"]["mean"], 4) for i in order_inits(low)}}
     md = result.markdown.read_text(encoding="utf-8")
     headline = md.split("## Headline")[1].split("\n- ")[1]
     assert headline.startswith("Full-frame ball AP@0.5 0.432, mAP@0.70–0.95 0.123 on demo test frames")
@@ -227,46 +227,6 @@ def test_no_random_single_seed_single_fraction_missing_files(tmp_path):
     assert text.count("Not available") >= 3  # audit, quality, split summary
 
 
-def test_error_bars_stop_at_what_the_metric_can_be():
-    y = np.array([0.9, 0.1, 0.5])
-    err = report._yerr(y, np.array([0.6, -0.3, np.nan]), np.array([1.3, 0.4, np.nan]))
-    np.testing.assert_allclose(err, [[0.3, 0.1, 0.0], [0.1, 0.3, 0.0]])
-    assert report._yerr(y, np.full(3, np.nan), np.full(3, np.nan)) is None  # one seed: no bars
-
-
-def test_overlays_shown_are_a_mix_of_hits_misses_and_false_positives(tmp_path):
-    folder = tmp_path / "demo"
-    (folder / "overlays").mkdir(parents=True)
-    rows = []
-    for i in range(12):  # 0-5: nothing, 6-7: misses, 8-9: hits, 10: hit + false positive, 11: false positive
-        hits, misses, fps = int(i in (8, 9, 10)), int(i in (6, 7)), int(i in (10, 11))
-        rows.append({"frame_id": f"f{i:02d}", "candidates": 5, "balls": hits + misses, "hits": hits,
-                     "misses": misses, "false_positives": fps})
-        cv2.imwrite(str(folder / "overlays" / f"f{i:02d}.png"), np.zeros((4, 4, 3), np.uint8))
-    pd.DataFrame(rows).to_csv(folder / "frames.csv", index=False)
-    items = report.overlay_items([folder], per_folder=4)
-    assert [it["patch_id"] for it in items] == ["f08", "f06", "f10", "f00"]  # hit, miss, false positive, any
-    assert items[2]["caption"] == "demo: f10 (1 hit, 0 misses, 1 false positive)"
-    # Without outcomes (no labels): evenly spread.
-    (folder / "frames.csv").unlink()
-    assert [it["patch_id"] for it in report.overlay_items([folder], per_folder=4)] == ["f00", "f03", "f06", "f09"]
-
-
-def test_formatting():
-    assert report.fmt_interval({"mean": 0.5, "lo": 0.4, "hi": 0.6, "n": 3}) == "0.5000 ± 0.1000"
-    assert report.fmt_interval({"mean": 0.5, "lo": None, "hi": None, "n": 1}) == "0.5000 (n=1)"
-    assert report.fmt_interval({"mean": 0.5, "lo": 0.4, "hi": 0.6, "n": 3}, n_expected=3) == "0.5000 ± 0.1000"
-    assert report.fmt_interval({"mean": -0.02, "lo": -0.03, "hi": -0.01, "n": 2}, sign=True) == "-0.0200 ± 0.0100"
-    assert report.fmt_interval(None) == "—"
-    assert report.order_inits({"random", "zeta", "maml"}) == ["maml", "random", "zeta"]
-
-
-@pytest.mark.parametrize("xyr", [(0.5, 0.5, 0.25), (math.nan,) * 3, (50.0, -40.0, 1e6)])
-def test_draw_patch_survives_any_circle(xyr):
-    img = report.draw_patch(np.zeros((8, 8, 3), np.uint8), (0.5, 0.5, 0.3), xyr, zoom=4)
-    assert img.shape == (32, 32, 3) and img[..., 1].max() > 100  # the true circle, green (anti-aliased)
-
-
 def test_results_json_round_trip_keeps_nulls(tmp_path):
     _study(tmp_path, inits=("maml",), seeds=(0,), fractions=(1.0,), curves=False)
     data = json.loads((tmp_path / "results.json").read_text())
@@ -274,7 +234,8 @@ def test_results_json_round_trip_keeps_nulls(tmp_path):
 
 
 def test_the_candidates_section_lists_radius_bins_and_splits_in_order():
-    from pipeline.report import Table, candidates_section
+    from pipeline.report import candidates_section
+    from pipeline.reporting.document import Table
 
     def cov(value):
         bins = {k: {"balls": 2, "coverage": value, "covered": 1, "wrong_scale": 1, "no_window": 0}
