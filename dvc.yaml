@@ -7,6 +7,7 @@ stages:
       - pipeline/bookkeeping.py
       - pipeline/check.py
       - pipeline/checkpoints.py
+      - pipeline/conditions.py
       - pipeline/finetune.py
       - pipeline/imaging.py
       - pipeline/inference.py
@@ -246,6 +247,7 @@ stages:
       - data/splits
       - pipeline/bookkeeping.py
       - pipeline/checkpoints.py
+      - pipeline/conditions.py
       - pipeline/imaging.py
       - pipeline/kernels
       - pipeline/maml.py
