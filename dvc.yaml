@@ -15,6 +15,7 @@ stages:
       - pipeline/labelers
       - pipeline/limits.py
       - pipeline/maml.py
+      - pipeline/meta_learning.py
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/params.py
@@ -251,6 +252,7 @@ stages:
       - pipeline/imaging.py
       - pipeline/kernels
       - pipeline/maml.py
+      - pipeline/meta_learning.py
       - pipeline/models
       - pipeline/patchset.py
       - pipeline/plots.py

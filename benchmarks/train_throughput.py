@@ -40,7 +40,7 @@ geometric mean then, about 1.6x against GroupNorm).
 Single cells move by up to about 0.4x between runs of the same code on this shared machine.
 
 The MAML section (part of the default run; ``--maml`` runs it alone) times meta-iterations of
-``pipeline.maml.meta_train`` itself with the stage's default sizes (4 tasks per meta-batch,
+``pipeline.meta_learning.meta_train`` itself with the stage's default sizes (4 tasks per meta-batch,
 support 16 + query 32, the full detector), second- and first-order, ``--maml-steps`` inner
 steps. Each configuration runs in a fresh subprocess, which reports meta-iterations/s (median
 over the iterations after the first) and peak memory: on CUDA ``torch.cuda.max_memory_allocated``
@@ -310,7 +310,7 @@ def maml_child(order: str, device: str, steps: int, iterations: int, threads: in
     """One configuration, run in a fresh process (so its memory peak is its own)."""
     import json
 
-    from pipeline.maml import MamlParams, meta_train
+    from pipeline.meta_learning import MamlParams, meta_train
     from pipeline.models import BallDetector
 
     params = MamlParams(meta_iterations=iterations, inner_steps=steps, first_order=order == "first", val_every=0,

@@ -1,5 +1,5 @@
 """What every training run keeps besides its maths, the same for ``training.fit`` (epochs) and
-``maml.meta_train`` (meta-iterations): the saved state and resuming from it, the settings'
+``meta_learning.meta_train`` (meta-iterations): the saved state and resuming from it, the settings'
 fingerprint, the best weights so far, the history as CSV and dvclive metrics, the progress bar.
 
 The state is one ``torch.save`` dict written atomically (a kill never leaves half a file); a run

@@ -17,7 +17,7 @@ from pipeline.export import ExportConfig
 from pipeline.finetune import FinetuneConfig
 from pipeline.labels import RefineConfig
 from pipeline.limits import LIMITS, Limits, problems_of, setting
-from pipeline.maml import MamlParams
+from pipeline.meta_learning import MamlParams
 from pipeline.params import build_checked
 from pipeline.patchset import PatchesConfig
 from pipeline.prelabel import PrelabelConfig
