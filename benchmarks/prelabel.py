@@ -1,9 +1,12 @@
-"""Benchmark of the classical labeller and of patch cutting on 640x480 frames, one process.
+"""Benchmark of the classical labeller and of patch cutting on 640x480 frames, one process; and
+the labeller's ball precision / recall / F1 on the real RoboEireann frames.
 
-    python benchmarks/prelabel.py [--frames 120]
+    python benchmarks/prelabel.py [--frames 120] [--real ../shared/data/spl-roboeireann]
 
-Targets (issue 3): the classical labeller at least 30 frames/s per core; patch cutting at
-least 10x the labeller's frame rate, so it is never the slow stage.
+Targets: the classical labeller at least 30 frames/s per core; patch cutting at least 10x the
+labeller's frame rate, so it is never the slow stage; on real frames ball F1 >= 0.65 at box IoU
+0.5 (issue 16). The real-frames rows compare the default settings with version 2's, measured in
+the same run (skipped, saying why, where the frames are absent).
 
 Both figures are compute only, on frames already in memory: neither includes the frames store's
 PNG decode, which both stages pay once per frame in the pipeline; it is timed on its own (and a
@@ -28,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pandas as pd  # noqa: E402
 
 from pipeline import imaging, schema  # noqa: E402
-from pipeline.labelers.classical import ClassicalLabeller  # noqa: E402
+from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller  # noqa: E402
+from pipeline.metrics import match_counts  # noqa: E402
 from pipeline.patchset import PatchesConfig, cut_frame, frame_balls  # noqa: E402
 from pipeline.prelabel import PrelabelConfig, _rows  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
@@ -65,10 +69,52 @@ def best_of(repeat: int, run) -> tuple[float, object]:
     return best, result
 
 
+# The settings that version 3 changed, as version 2 had them.
+VERSION_2 = {"max_ball_radius": 70.0, "score_threshold": 0.6, "ball_dark_ratio": 0.8, "field_dark_ratio": 0.45,
+             "field_bright_ratio": math.inf}
+
+
+def real_quality(labeller: ClassicalLabeller, frames: dict[str, np.ndarray], labels: pd.DataFrame
+                 ) -> tuple[float, float, float, float]:
+    """(frames/s, ball precision, recall, F1) at box IoU 0.5 against the labelled ball boxes."""
+    balls = labels[labels["cls"] == "ball"]
+    truth = {f: g[["x1", "y1", "x2", "y2"]].to_numpy(float) for f, g in balls.groupby("frame_id")}
+    started = time.perf_counter()
+    found = {f: [d for d in labeller.detect(rgb) if d.cls == "ball"] for f, rgb in frames.items()}
+    seconds = time.perf_counter() - started
+    tp = fp = fn = 0
+    for f, dets in found.items():
+        boxes = np.array([[d.x1, d.y1, d.x2, d.y2] for d in dets], float).reshape(-1, 4)
+        a, b, c = match_counts(boxes, np.array([d.score for d in dets]), truth.get(f, np.zeros((0, 4))), 0.5)
+        tp, fp, fn = tp + a, fp + b, fn + c
+    return (len(frames) / seconds, tp / max(1, tp + fp), tp / max(1, tp + fn), 2 * tp / max(1, 2 * tp + fp + fn))
+
+
+def report_real(data: Path) -> None:
+    if not (data / "images").is_dir():
+        print(f"real frames: skipped, no {data}/images (the RoboEireann set of ../shared)")
+        return
+    from real_frames import load_set  # beside this script
+
+    from pipeline.labels import RefineConfig
+
+    frames, index, labels, _ = load_set(data, RefineConfig())
+    frames = {f: frames[f] for f in index["frame_id"]}
+    print(f"real frames: {len(frames)} labelled RoboEireann frames, {int((labels['cls'] == 'ball').sum())} balls; "
+          "ball boxes matched at IoU 0.5")
+    print("| settings | frames/s per core | precision | recall | F1 |")
+    print("|---|---|---|---|---|")
+    for name, config in (("default (version 3)", ClassicalConfig()), ("version 2", ClassicalConfig(**VERSION_2))):
+        fps, precision, recall, f1 = real_quality(ClassicalLabeller(config), frames, labels)
+        print(f"| {name} | {fps:.1f} | {precision:.3f} | {recall:.3f} | {f1:.3f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--repeat", type=int, default=3, help="passes per figure; the fastest counts")
+    parser.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
+                        / "spl-roboeireann", help="real frames with YOLO labels (images/, labels/)")
     args = parser.parse_args()
     cv2.setNumThreads(1)  # per-core figures
     images = frames(args.frames)
@@ -91,6 +137,7 @@ def main() -> None:
           f"= {patch_fps / label_fps:4.1f}x the labeller (target >= 10x)")
     print(f"(both exclude decoding; PNG decode of a stored frame: {decode_fps:6.1f} frames/s; with it in both "
           f"stages, patches = {(label_s + decode_s) / (patch_s + decode_s):4.1f}x prelabel)")
+    report_real(args.real)
 
 
 if __name__ == "__main__":

@@ -6,8 +6,10 @@ Needs no weights, so the demo pipeline runs anywhere. The algorithm, per frame:
    brightness-free chromaticity ``(r, g) = (R, G) / I``.
 2. Field colour: the mode of a 2-D chromaticity histogram over greenish, not-too-dark pixels
    (so a colour cast or a dark scene moves the cluster, not fixed thresholds), with a tolerance
-   from the cluster's own spread. Field mask = near that chroma and not much darker than the
-   field's median brightness (black ball patches fall out, hard green shadows stay in).
+   from the cluster's own spread. Field mask = near that chroma, not much darker than the
+   field's median brightness (black ball patches fall out, hard green shadows stay in) and not
+   much brighter (under a camera's green cast white lines and balls share the grass's chroma,
+   never its brightness).
 3. Field region: filled convex hull of the large field components; everything non-field
    inside it is an object candidate.
 4. Balls: distance transform of the non-field mask; its local maxima next to dark pixels are
@@ -36,15 +38,16 @@ from pipeline.labelers.base import Detection
 @dataclass
 class ClassicalConfig:
     min_ball_radius: float = 3.0
-    max_ball_radius: float = 70.0
-    score_threshold: float = 0.6  # sweep on demo + RoboEireann: best demo F1 with RoboEireann P >= 0.6
+    max_ball_radius: float = 100.0  # a ball at a NAO's feet in the lower camera: r up to ~90 px at 640x480
+    score_threshold: float = 0.65  # version 3's sweep: RoboEireann and demo F1 up, demo recall kept
     min_scored_radius: float = 6.0  # refined circles smaller than this (px) are too ambiguous to score
     min_ball_brightness: float = 1.6  # the ball's white (p92 of the disc) relative to the field median
     min_inner_dark: float = 0.05  # dark-patch share of the inner 0.6 r disc (patches enclosed, not on the rim)
     max_balls: int = 3  # per frame
     work_width: int = 160  # width of the downscaled segmentation image
-    field_dark_ratio: float = 0.45  # field pixels are at least this bright relative to the field median
-    ball_dark_ratio: float = 0.8  # non-field pixels darker than this (x field median) are ball-patch evidence
+    field_dark_ratio: float = 0.55  # field pixels are at least this bright relative to the field median
+    field_bright_ratio: float = 1.4  # ... and at most this bright
+    ball_dark_ratio: float = 1.0  # non-field pixels darker than this (x field median) are ball-patch evidence
     chroma_tol_min: float = 0.025  # bounds of the chroma tolerance around the field cluster
     chroma_tol_max: float = 0.07
     max_candidates: int = 25  # ball candidates refined at full resolution per frame
@@ -66,9 +69,10 @@ class _Field:
     def __init__(self, r0: float, g0: float, tol: float, bright: float, ok: bool):
         self.r0, self.g0, self.tol, self.bright, self.ok = r0, g0, tol, bright, ok
 
-    def mask(self, s: np.ndarray, r: np.ndarray, g: np.ndarray, dark_ratio: float) -> np.ndarray:
+    def mask(self, s: np.ndarray, r: np.ndarray, g: np.ndarray, cfg: ClassicalConfig) -> np.ndarray:
         d2 = (r - self.r0) ** 2 + (g - self.g0) ** 2
-        return (d2 < self.tol**2) & (s > dark_ratio * self.bright)
+        return ((d2 < self.tol**2) & (s > cfg.field_dark_ratio * self.bright)
+                & (s < cfg.field_bright_ratio * self.bright))
 
 
 def _fit_field(s: np.ndarray, r: np.ndarray, g: np.ndarray, cfg: ClassicalConfig) -> _Field:
@@ -124,7 +128,7 @@ def segment(rgb: np.ndarray, cfg: ClassicalConfig) -> Segmentation | None:
     field = _fit_field(s, r, g, cfg)
     if not field.ok:
         return None
-    fmask = field.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
+    fmask = field.mask(s, r, g, cfg).astype(np.uint8)
     fclean = cv2.morphologyEx(fmask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(fclean, connectivity=4)
     big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= 0.02 * w * h]
@@ -190,7 +194,7 @@ def _ramp(x: float, lo: float, hi: float) -> float:
 
 class ClassicalLabeller:
     name = "classical"
-    version = "2"
+    version = "3"
 
     def __init__(self, config: ClassicalConfig | None = None):
         self.config = config or ClassicalConfig()
@@ -235,7 +239,7 @@ class ClassicalLabeller:
         if roi.shape[0] < 3 or roi.shape[1] < 3:
             return None
         s, r, g = _chroma(roi)
-        fm = field.mask(s, r, g, cfg.field_dark_ratio).astype(np.uint8)
+        fm = field.mask(s, r, g, cfg).astype(np.uint8)
         fm = cv2.medianBlur(fm * 255, 3) // 255
         nf = (1 - fm).astype(np.uint8)
         nf[0, :] = nf[-1, :] = 0
@@ -312,7 +316,7 @@ class ClassicalLabeller:
         # white / grey: brighter than the field, chroma far from the field cluster
         whiteish = (s > 1.1 * field.bright) & (((r - field.r0) ** 2 + (g - field.g0) ** 2) > field.tol**2)
         obj = (whiteish | (nonfield > 0)).astype(np.uint8)
-        obj &= (1 - (field.mask(s, r, g, cfg.field_dark_ratio))).astype(np.uint8)
+        obj &= (1 - (field.mask(s, r, g, cfg))).astype(np.uint8)
         obj = cv2.morphologyEx(obj, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))  # drop thin lines
         obj = cv2.morphologyEx(obj, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(obj, connectivity=8)
