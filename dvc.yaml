@@ -505,6 +505,7 @@ stages:
       - pipeline/annotations
       - pipeline/detect.py
       - pipeline/export.py
+      - pipeline/frame_eval.py
       - pipeline/frames.py
       - pipeline/fullframe.py
       - pipeline/imaging.py
@@ -541,6 +542,7 @@ stages:
       - pipeline/annotations
       - pipeline/detect.py
       - pipeline/export.py
+      - pipeline/frame_eval.py
       - pipeline/frames.py
       - pipeline/fullframe.py
       - pipeline/imaging.py

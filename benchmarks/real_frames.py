@@ -23,7 +23,7 @@ per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side;
 four random crops away from balls and one at each labelled robot's feet): accuracy, ball F1,
 mean circle IoU, patch AP@0.5 and mAP@0.70:0.95 (``pipeline.metrics.summarize``); and full-frame
 ``detect`` on the test frames (the configured proposals, NMS, re-centring): AP@0.5 and
-mAP@0.70:0.95 (``pipeline.detect.frame_ap``), and the ball F1 of its detections at
+mAP@0.70:0.95 (``pipeline.frame_eval.frame_ap``), and the ball F1 of its detections at
 ``prelabel.score_threshold`` (circle IoU >= 0.5): the model as the pre-labeller of new frames
 (``prelabel.backend: detector``). Prints each fold and the mean and spread (sd over
 fold x seed runs).
@@ -57,7 +57,8 @@ from torch import nn  # noqa: E402
 
 from pipeline import finetune as finetune_stage  # noqa: E402
 from pipeline import metrics  # noqa: E402
-from pipeline.detect import FrameTruth, detect_frames, frame_ap, frame_outcomes  # noqa: E402
+from pipeline.detect import detect_frames  # noqa: E402
+from pipeline.frame_eval import FrameTruth, frame_ap, frame_outcomes  # noqa: E402
 from pipeline.frames import iter_frames  # noqa: E402
 from pipeline.hard_negatives import frame_miner  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
