@@ -515,6 +515,7 @@ stages:
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/overlays.py
       - pipeline/patchset.py
       - pipeline/proposals.py
       - pipeline/schema.py
@@ -552,6 +553,7 @@ stages:
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/overlays.py
       - pipeline/patchset.py
       - pipeline/proposals.py
       - pipeline/schema.py

@@ -3,8 +3,8 @@ folders or a frames store, and its evaluation against frame labels.
 
 Per frame the candidates (``pipeline.proposals``) go through ``pipeline.inference.detect_frame``
 (the model in batches, NMS, re-centred views), and the detections become rows of
-``schema.DETECTIONS``; overlays, a video and, with labels, the full-frame AP and per-frame
-outcomes (``pipeline.frame_eval``) are written beside them.
+``schema.DETECTIONS``; overlays and a video (``pipeline.overlays``) and, with labels, the
+full-frame AP and per-frame outcomes (``pipeline.frame_eval``) are written beside them.
 
 Frames come from anything ``extract`` reads (logs, videos, image folders: the same readers and
 frame ids, nothing written: ``pipeline.frames.iter_frames``) or from a frames store folder.
@@ -18,7 +18,6 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 
@@ -27,6 +26,7 @@ from pipeline.errors import InputError
 from pipeline.frame_eval import FrameTruth, frame_ap, frame_outcomes
 from pipeline.frames import Frame, iter_frames
 from pipeline.inference import TorchScorer, detect_frame, load_scorer
+from pipeline.overlays import Drawer
 from pipeline.proposals import DetectConfig, make_generator
 
 __all__ = ["DetectResult", "detect_frames", "run_detect"]
@@ -103,66 +103,6 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
     return DetectResult(detections, frames_table, name)
 
 
-# ------------------------------------------------------------------------------ drawing
-DETECTION_COLOUR = (255, 64, 0)  # RGB: orange-red
-TRUTH_COLOUR = (0, 255, 255)  # RGB: cyan
-
-
-def draw(rgb: np.ndarray, detections: pd.DataFrame, truth: pd.DataFrame | None = None,
-         threshold: float = 0.5) -> np.ndarray:
-    """A copy of the frame with the truth circles (cyan, thin) and the detections at or above
-    ``threshold`` (orange, with their score), as RGB."""
-    out = np.ascontiguousarray(rgb, np.uint8).copy()
-    shift = 4  # sub-pixel drawing
-    one = 1 << shift
-    if truth is not None:
-        for cx, cy, r in truth[["cx", "cy", "r"]].to_numpy(np.float64):
-            cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), TRUTH_COLOUR, 1, cv2.LINE_AA, shift)
-    scale = max(0.45, out.shape[0] / 800)  # readable on a 320x240 lower image and a 640x480 upper one
-    for cx, cy, r, s in detections[["cx", "cy", "r", "score"]].to_numpy(np.float64):
-        if s < threshold:
-            continue
-        cv2.circle(out, (int(cx * one), int(cy * one)), max(1, int(r * one)), DETECTION_COLOUR, 2, cv2.LINE_AA, shift)
-        org = (int(max(0, cx - r)), int(max(12, cy - r - 4)))
-        # Dark outline under the text: the score stays legible on white lines and bright field.
-        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, f"{s:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, DETECTION_COLOUR, 1, cv2.LINE_AA)
-    return out
-
-
-class _Drawer:
-    """Overlay PNGs (``overlays/<frame id>.png``) and, with ``video``, one MP4 per source and
-    camera (``video/<source>_<camera>.mp4``, mp4v; frame sizes differ between cameras)."""
-
-    def __init__(self, out: Path, truth: Callable[[str], pd.DataFrame | None] | None, threshold: float, pngs: bool,
-                 video: bool, fps: float = 10.0):
-        self.out, self.threshold, self.pngs, self.video, self.fps = out, threshold, pngs, video, fps
-        self.truth = truth
-        self.writers: dict[str, cv2.VideoWriter] = {}
-        if pngs:
-            (out / "overlays").mkdir(parents=True, exist_ok=True)
-        if video:
-            (out / "video").mkdir(parents=True, exist_ok=True)
-
-    def __call__(self, meta: dict, rgb: np.ndarray, table: pd.DataFrame) -> None:
-        truth = None if self.truth is None else self.truth(meta["frame_id"])
-        bgr = cv2.cvtColor(draw(rgb, table, truth, self.threshold), cv2.COLOR_RGB2BGR)
-        if self.pngs:
-            ok, buf = cv2.imencode(".png", bgr)
-            (self.out / "overlays" / f"{schema.safe_name(meta['frame_id'])}.png").write_bytes(buf.tobytes())
-        if self.video:
-            key = schema.safe_name(f"{meta.get('source', '')}_{meta.get('camera', '')}")
-            if key not in self.writers:
-                path = self.out / "video" / f"{key}.mp4"
-                self.writers[key] = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
-                                                    (bgr.shape[1], bgr.shape[0]))
-            self.writers[key].write(bgr)
-
-    def close(self) -> None:
-        for w in self.writers.values():
-            w.release()
-
-
 def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, config: DetectConfig, *,
                ball_share: float = 0.5, draw_overlays: bool = False, video: bool = False,
                labels: str | Path | None = None, refine_config=None, frame_ids: Iterable[str] | None = None,
@@ -187,7 +127,7 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
     with store.atomic_dir(out) as tmp:
         drawer = None
         if draw_overlays or video:
-            drawer = _Drawer(tmp, truth.circles if truth is not None else None, config.draw_threshold,
+            drawer = Drawer(tmp, truth.circles if truth is not None else None, config.draw_threshold,
                              draw_overlays, video, fps)
         frames = iter_frames(inputs, config.every_nth, frame_ids, problems)
         if truth is not None:
