@@ -82,5 +82,5 @@ def test_every_module_a_stage_runs_is_one_of_its_deps(name, command, deps):
 
 
 def test_the_check_sees_function_level_imports():
-    tree = ast.parse("def f():\n    from pipeline.detect import frame_ap\n    from pipeline import metrics\n")
+    tree = ast.parse("def f():\n    from pipeline.detect import run_detect\n    from pipeline import metrics\n")
     assert imported_modules(tree, "pipeline") == {"pipeline", "pipeline.detect", "pipeline.metrics"}
