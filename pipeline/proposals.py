@@ -51,10 +51,10 @@ class DetectConfig:
     proposals: str = setting("learned", choices=GENERATORS)  # candidate generator: learned, classical or sliding
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
     # window side x the proposed ball's
-    learned_scales: list[float] = setting(factory=lambda: [0.7, 1.0, 1.4], gt=0, nonempty=True)
+    learned_scales: list[float] = setting(factory=lambda: [0.7, 1.0, 1.4, 2.0], gt=0, nonempty=True)
     # window side x blob size
     classical_scales: list[float] = setting(factory=lambda: [0.8, 1.25, 2.0], gt=0, nonempty=True)
-    max_candidates: int = setting(48, ge=1)  # learned / classical windows per frame at most (strongest first)
+    max_candidates: int = setting(64, ge=1)  # learned / classical windows per frame at most (strongest first)
     # window side / frame height
     sliding_scales: list[float] = setting(factory=lambda: [0.05, 0.1, 0.2, 0.4], gt=0, le=1, nonempty=True)
     sliding_stride: float = setting(0.5, gt=0, le=1)  # sliding window step / side
@@ -91,7 +91,7 @@ class ClassicalProposals:
 
     name = "classical"
 
-    def __init__(self, scales=(0.8, 1.25, 2.0), max_candidates: int = 48, ball_share: float = 0.625,
+    def __init__(self, scales=(0.8, 1.25, 2.0), max_candidates: int = 64, ball_share: float = 0.625,
                  classical: ClassicalConfig | None = None):
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
@@ -138,7 +138,7 @@ class LearnedProposals:
 
     name = "learned"
 
-    def __init__(self, proposer, scales=(0.7, 1.0, 1.4), max_candidates: int = 48, ball_share: float = 0.625):
+    def __init__(self, proposer, scales=(0.7, 1.0, 1.4, 2.0), max_candidates: int = 64, ball_share: float = 0.625):
         """``proposer``: a BallProposer, the proposer stage's checkpoint or its exported ``.onnx``."""
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
