@@ -475,6 +475,7 @@ stages:
       - proposer
       - detect.max_candidates
       - detect.learned_scales
+      - detect.learned_mirror
       - detect.classical_scales
       - patches.ball_share
       - patches.share_jitter
