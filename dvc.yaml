@@ -475,7 +475,6 @@ stages:
       - proposer
       - detect.max_candidates
       - detect.learned_scales
-      - detect.learned_mirror
       - detect.classical_scales
       - patches.ball_share
       - patches.share_jitter
