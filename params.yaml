@@ -145,7 +145,6 @@ detect:                  # full-frame detection with the patch model
   proposals: learned     # learned (the proposer stage's network), classical (blob + circle evidence) or sliding (dense, slow)
   proposer: models/proposer.pt   # learned: the proposer checkpoint
   learned_scales: [0.7, 1.0, 1.4, 2.0]  # learned: window side x (2 r / patches.ball_share) around each proposed ball
-  learned_mirror: true   # learned: the frame flipped left-right as well, the maps averaged (benchmarks/real_frames.py)
   classical_scales: [0.8, 1.25, 2.0]   # window side x (2 r / patches.ball_share) around each blob
   max_candidates: 64     # learned / classical windows per frame (strongest first)
   sliding_scales: [0.05, 0.1, 0.2, 0.4]  # sliding window side / frame height (24..192 px at 480)

@@ -147,15 +147,12 @@ def main() -> None:
         torch.manual_seed(0)
         proposer, origin = BallProposer().eval(), "a randomly initialised proposer"
     print(f"(learned: {origin})")
-    print(f"{'proposals':<15} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
+    print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
           f"{'share':>6}")
-    # "learned, 1 view": without the mirrored frame (detect.learned_mirror false), the baseline of its cost.
-    for label in ("learned", "learned, 1 view", "classical", "sliding"):
-        name = label.split(",")[0]
-        config = DetectConfig(proposals=name, batch_size=256 if name == "sliding" else 64,
-                              learned_mirror=label == "learned")
-        generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates,
-                                      mirror=config.learned_mirror) if name == "learned" else make_generator(config))
+    for name in ("learned", "classical", "sliding"):
+        config = DetectConfig(proposals=name, batch_size=256 if name == "sliding" else 64)
+        generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
+                     if name == "learned" else make_generator(config))
         subset = images if name != "sliding" else images[: max(2, len(images) // 6)]
         detect_frames(scorer, list(zip(metas, subset))[:1], config, generator=generator)  # warm-up
         best, best_candidates, result = math.inf, math.inf, None
@@ -169,7 +166,7 @@ def main() -> None:
             best_candidates = min(best_candidates, time.perf_counter() - start)
         n = len(subset)
         mark = "  (target >= 30: " + ("met)" if n / best >= 30 else "MISSED)") if name != "sliding" else ""
-        print(f"{label:<15} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f} "
+        print(f"{name:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f} "
               f"{best_candidates / n * 1e3:>13.1f} {best_candidates / best:>6.0%}{mark}")
     tmp.cleanup()
 

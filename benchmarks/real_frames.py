@@ -489,7 +489,7 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 proposer = fold_proposer(params_path, table, data, frames, labels, Path(tmp) / f"fold{k}-proposer.pt")
                 learned = LearnedProposals(proposer, detect_config.learned_scales, detect_config.max_candidates,
-                                           ball_share, detect_config.learned_mirror)
+                                           ball_share)
                 classical = ClassicalProposals(detect_config.classical_scales, detect_config.max_candidates,
                                                ball_share)
                 for name, g in (("learned", learned), ("classical", classical)):

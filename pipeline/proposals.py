@@ -5,8 +5,7 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
 
 * ``learned`` (default): the proposer stage's network (``pipeline.models.proposer``; its
   checkpoint in PyTorch or the exported ``.onnx`` in ONNX Runtime) on the frame resized to its
-  input size, one pass per frame and one of the frame flipped left-right (``learned_mirror``;
-  the two maps averaged: far balls found in either view); its strongest local maxima, best first,
+  input size, one pass per frame; its strongest local maxima, best first,
   each a circle (centre, radius) that gives windows of side ``2 r / ball_share x m`` for every
   m in ``learned_scales``; at most ``max_candidates`` windows. It learns the balls of your
   labelled frames (far ones, ones on lines, at robots' feet, cut by the frame's edge) where
@@ -53,8 +52,6 @@ class DetectConfig:
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
     # window side x the proposed ball's
     learned_scales: list[float] = setting(factory=lambda: [0.7, 1.0, 1.4, 2.0], gt=0, nonempty=True)
-    # learned: the frame flipped left-right as well, the two maps averaged (test-time augmentation)
-    learned_mirror: bool = True
     # window side x blob size
     classical_scales: list[float] = setting(factory=lambda: [0.8, 1.25, 2.0], gt=0, nonempty=True)
     max_candidates: int = setting(64, ge=1)  # learned / classical windows per frame at most (strongest first)
@@ -141,14 +138,11 @@ class LearnedProposals:
 
     name = "learned"
 
-    def __init__(self, proposer, scales=(0.7, 1.0, 1.4, 2.0), max_candidates: int = 64, ball_share: float = 0.625,
-                 mirror: bool = True):
-        """``proposer``: a BallProposer, the proposer stage's checkpoint or its exported ``.onnx``;
-        ``mirror``: also look at the frame flipped left-right and average the two maps."""
+    def __init__(self, proposer, scales=(0.7, 1.0, 1.4, 2.0), max_candidates: int = 64, ball_share: float = 0.625):
+        """``proposer``: a BallProposer, the proposer stage's checkpoint or its exported ``.onnx``."""
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
         self.ball_share = ball_share
-        self.mirror = mirror
         self.peaks = max(1, math.ceil(max_candidates / len(self.scales)))
         if isinstance(proposer, (str, Path)) and Path(proposer).suffix == ".onnx":
             self._onnx_session(Path(proposer))
@@ -170,32 +164,27 @@ class LearnedProposals:
         self.input_size = (int(shape[3]), int(shape[2]))
         self._map = self._onnx_map
 
-    def _torch_map(self, frames: np.ndarray):
+    def _torch_map(self, frame: np.ndarray):
         import torch
 
         with torch.inference_mode():
-            return self.proposer(torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2))
+            return self.proposer(torch.from_numpy(frame).permute(2, 0, 1)[None])
 
-    def _onnx_map(self, frames: np.ndarray):
+    def _onnx_map(self, frame: np.ndarray):
         import torch
 
-        x = np.ascontiguousarray(frames.transpose(0, 3, 1, 2), np.float32)
+        x = np.ascontiguousarray(frame.transpose(2, 0, 1)[None], np.float32)
         return torch.from_numpy(self.session.run(["map"], {"frame": x})[0])
 
     def circles(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Proposed balls (K, 3: cx, cy, r in frame pixels) and their probabilities, best first."""
         import cv2
 
-        from pipeline.models.proposer import merge_mirrored, peaks
+        from pipeline.models.proposer import peaks
 
         height, width = rgb.shape[:2]
         small = cv2.resize(np.ascontiguousarray(rgb, np.uint8), self.input_size, interpolation=cv2.INTER_AREA)
-        if self.mirror:
-            maps = self._map(np.stack([small, small[:, ::-1]]))
-            maps = merge_mirrored(maps[:1], maps[1:])
-        else:
-            maps = self._map(small[None])
-        circles, prob = peaks(maps, self.peaks)
+        circles, prob = peaks(self._map(small), self.peaks)
         sx, sy = width / self.input_size[0], height / self.input_size[1]
         out = circles[0].double().numpy() * np.array([sx, sy, (sx + sy) / 2])
         return out, prob[0].double().numpy()
@@ -246,7 +235,7 @@ def make_generator(config: DetectConfig, ball_share: float = 0.5):
         if not path.is_file():
             raise InputError(path, "no proposer checkpoint for detect.proposals learned: run `dvc repro proposer` "
                                    "(or `python -m pipeline proposer`), or set detect.proposals to classical")
-        return LearnedProposals(path, config.learned_scales, config.max_candidates, ball_share, config.learned_mirror)
+        return LearnedProposals(path, config.learned_scales, config.max_candidates, ball_share)
     if config.proposals == "classical":
         return ClassicalProposals(config.classical_scales, config.max_candidates, ball_share)
     if config.proposals == "sliding":

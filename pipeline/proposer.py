@@ -126,7 +126,7 @@ def proposer_stage(frames_dir: Path, labels_path: Path, manifest: Path, out: Pat
     proposer = train_proposer(data, split_of, params, train_config, out, curves, resume, progress)
     shares = (patches.ball_share * (1 - patches.share_jitter), patches.ball_share * (1 + patches.share_jitter))
     generators = {"learned": LearnedProposals(proposer, detect.learned_scales, detect.max_candidates,
-                                              patches.ball_share, detect.learned_mirror),
+                                              patches.ball_share),
                   "classical": ClassicalProposals(detect.classical_scales, detect.max_candidates, patches.ball_share)}
     result = {"trained_scales": list(shares), "max_candidates": detect.max_candidates, "splits": {}}
     for split in ("val", "test"):

@@ -33,7 +33,7 @@ from pipeline.metrics import circle_iou
 from pipeline.models import BallDetector, BallProposer, ModelConfig, ProposalTask, ProposerConfig, split_state
 from pipeline.models.task import DetectionTask
 from pipeline.params import build
-from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals, SlidingProposals, make_generator
+from pipeline.proposals import ClassicalProposals, DetectConfig, SlidingProposals, make_generator
 from pipeline.windows import ball_window, crop
 
 BALL = (212.0, 141.0, 11.0)  # cx, cy, r of the ball in the synthetic frame
@@ -173,27 +173,6 @@ def test_learned_proposals_come_from_a_trained_proposer_checkpoint(tmp_path):
         make_generator(DetectConfig(proposals="learned", proposer=str(tmp_path / "detector.pt")))
     with pytest.raises(InputError, match=r"proposer\.pt: a 'proposer' checkpoint, not a detector's"):
         load_scorer(path)
-
-
-def test_mirrored_proposals_of_a_mirrored_frame_are_the_mirror_image():
-    """With learned_mirror both views are averaged, so a frame and its left-right flip give the
-    same circles reflected (x -> width - x): the flipped map is put back the right way round."""
-    torch.manual_seed(3)
-    proposer = BallProposer(ProposerConfig(input_size=(160, 128))).eval()
-    with torch.no_grad():
-        for p in proposer.parameters():
-            p.normal_(0, 0.3)
-    rgb = np.random.default_rng(2).integers(0, 255, (256, 320, 3), dtype=np.uint8)
-    both = LearnedProposals(proposer, max_candidates=12)
-    circles, prob = both.circles(rgb)
-    mirrored, mirrored_prob = both.circles(np.ascontiguousarray(rgb[:, ::-1]))
-    order = np.lexsort((circles[:, 1], circles[:, 0]))
-    reflected = mirrored * [-1, 1, 1] + [320, 0, 0]
-    assert np.allclose(np.sort(prob), np.sort(mirrored_prob), atol=1e-5)
-    assert np.allclose(circles[order], reflected[np.lexsort((reflected[:, 1], reflected[:, 0]))], atol=1e-3)
-    # One view only is not symmetric: the option changes what is proposed.
-    one, _ = LearnedProposals(proposer, max_candidates=12, mirror=False).circles(rgb)
-    assert not np.allclose(one, circles, atol=1e-3)
 
 
 def test_classical_proposals_rank_a_ball_on_a_line_above_field_speckles():

@@ -166,17 +166,6 @@ def peaks(maps: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.stack([cx, cy, r], -1), top
 
 
-def merge_mirrored(maps: torch.Tensor, mirrored: torch.Tensor) -> torch.Tensor:
-    """One map [N, 4, rows, cols] from the maps of frames and of the same frames flipped
-    left-right (test-time augmentation): the mirrored map is flipped back (a cell's x offset
-    becomes 1 - x), probabilities and the other outputs are averaged."""
-    back = mirrored.flip(-1)
-    prob = (torch.sigmoid(maps[:, 0]) + torch.sigmoid(back[:, 0])) / 2
-    eps = torch.finfo(prob.dtype).eps
-    return torch.stack([torch.logit(prob.clamp(eps, 1 - eps)), (maps[:, 1] + 1 - back[:, 1]) / 2,
-                        (maps[:, 2] + back[:, 2]) / 2, (maps[:, 3] + back[:, 3]) / 2], 1)
-
-
 def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.Generator,
                    zoom: tuple[float, float] = (0.3, 1.5), flip: float = 0.5, gain: tuple[float, float] = (0.7, 1.3),
                    shift: float = 20.0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -16,7 +16,6 @@ from pipeline.models.proposer import (
     augment_frames,
     focal_loss,
     heatmap_targets,
-    merge_mirrored,
     peaks,
 )
 
@@ -92,27 +91,6 @@ def test_peaks_decode_the_targets_back_to_the_balls():
     assert (prob > 0.99).all()
     # More peaks asked for than cells: every cell, no error.
     assert peaks(maps, 1000)[0].shape == (1, 48, 3)
-
-
-def _target_map(balls, grid):
-    t = heatmap_targets(torch.tensor(balls), grid)
-    return torch.cat([torch.where(t["heat"] >= 1, 8.0, -8.0)[:, None], t["reg"]], 1)
-
-
-def test_the_mirrored_frames_map_flipped_back_finds_the_same_ball():
-    # A 64 px wide frame: the ball at x 20.5 is at 64 - 20.5 = 43.5 in the mirrored frame.
-    maps = _target_map([[[20.5, 13.0, 4.0]]], (6, 8))
-    mirrored = _target_map([[[43.5, 13.0, 4.0]]], (6, 8))
-    circles, prob = peaks(merge_mirrored(maps, mirrored), 1)
-    assert torch.allclose(circles[0, 0], torch.tensor([20.5, 13.0, 4.0]), atol=1e-4)
-    assert prob[0, 0] > 0.99
-    # Seen in one view only: half the probability; the radius is the mean of the two views' logs.
-    other = _target_map([[[43.5, 13.0, 16.0]]], (6, 8))
-    other[:, 0] = -30.0
-    merged = merge_mirrored(maps, other)
-    _, prob = peaks(merged, 1)
-    assert prob[0, 0] == pytest.approx((torch.sigmoid(torch.tensor(8.0)) + torch.sigmoid(torch.tensor(-30.0))) / 2, rel=1e-4)
-    assert peaks(merged, 1)[0][0, 0, 2] == pytest.approx(8.0, rel=1e-4)  # exp((log 4 + log 16) / 2)
 
 
 def test_augmented_balls_follow_their_pixels():
