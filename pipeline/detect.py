@@ -28,6 +28,7 @@ from pipeline.frames import Frame, iter_frames
 from pipeline.inference import TorchScorer, detect_frame, load_scorer
 from pipeline.overlays import Drawer
 from pipeline.proposals import DetectConfig, make_generator
+from pipeline.windows import BALL_SHARE
 
 __all__ = ["DetectResult", "detect_frames", "run_detect"]
 
@@ -63,7 +64,7 @@ def _fmt(v) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
 
 
-def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generator=None, ball_share: float = 0.5,
+def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generator=None, ball_share: float = BALL_SHARE,
                   on_frame: Callable[[dict, np.ndarray, pd.DataFrame], None] | None = None) -> DetectResult:
     """Detections on every frame. ``scorer``: a BallDetector, :class:`TorchScorer`,
     :class:`OnnxScorer` or any callable with ``patch_size``: uint8 (N, S, S, 3) -> (prob, xyr).
@@ -104,7 +105,7 @@ def detect_frames(scorer, frames: Iterable[Frame], config: DetectConfig, generat
 
 
 def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, config: DetectConfig, *,
-               ball_share: float = 0.5, draw_overlays: bool = False, video: bool = False,
+               ball_share: float = BALL_SHARE, draw_overlays: bool = False, video: bool = False,
                labels: str | Path | None = None, refine_config=None, frame_ids: Iterable[str] | None = None,
                metrics_path: str | Path | None = None, fps: float = 10.0, progress: bool = True,
                name: str | None = None) -> DetectResult:
@@ -128,7 +129,7 @@ def run_detect(model: str | Path, inputs: list[str | Path], out: str | Path, con
         drawer = None
         if draw_overlays or video:
             drawer = Drawer(tmp, truth.circles if truth is not None else None, config.draw_threshold,
-                             draw_overlays, video, fps)
+                            draw_overlays, video, fps)
         frames = iter_frames(inputs, config.every_nth, frame_ids, problems)
         if truth is not None:
             frames = truth.follow(frames)

@@ -18,7 +18,7 @@ import numpy as np
 from pipeline import metrics
 from pipeline.errors import InputError
 from pipeline.proposals import MIN_SIDE, DetectConfig
-from pipeline.windows import ball_window, crop
+from pipeline.windows import BALL_SHARE, ball_window, crop
 
 
 # ------------------------------------------------------------------------------ the model
@@ -173,7 +173,7 @@ def recentred_windows(found: dict[str, np.ndarray], width: int, height: int, bal
 
 
 def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectConfig,
-                 ball_share: float = 0.5) -> dict[str, np.ndarray]:
+                 ball_share: float = BALL_SHARE) -> dict[str, np.ndarray]:
     """The detections of one frame (see :func:`score_windows`). Then ``config.refine_passes``
     times: each detection's window re-cut around its circle at the trained scale (a proposal
     rarely frames the ball as training did) and scored again; a detection's circle and score

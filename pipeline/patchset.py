@@ -26,7 +26,7 @@ from tqdm import tqdm
 from pipeline import schema, store
 from pipeline.errors import InputError
 from pipeline.limits import setting
-from pipeline.windows import CENTRE_MARGIN, ball_window, crop, hard_candidates, window_inside
+from pipeline.windows import BALL_SHARE, CENTRE_MARGIN, ball_window, crop, hard_candidates, window_inside
 
 
 @dataclass
@@ -34,7 +34,7 @@ class PatchesConfig:
     """``patches`` section of params.yaml."""
 
     size: int = setting(32, ge=8, le=256)  # patch side in pixels (the model's input)
-    ball_share: float = setting(0.625, gt=0, le=1)  # ball diameter / patch side, on average (side 1.6 diameters)
+    ball_share: float = setting(BALL_SHARE, gt=0, le=1)  # ball diameter / patch side, on average (side 1.6 diameters)
     share_jitter: float = setting(0.3, ge=0, lt=1)  # relative spread of that share (uniform, +-)
     # ball centre shift from the patch centre, fraction of the side (+-)
     offset_jitter: float = setting(0.2, ge=0, le=0.5)

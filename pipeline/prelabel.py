@@ -21,6 +21,7 @@ from pipeline import metrics, schema, store
 from pipeline.errors import InputError
 from pipeline.labelers.base import CLASSES, Detection, Labeller
 from pipeline.limits import setting
+from pipeline.windows import BALL_SHARE
 
 BACKENDS = ("classical", "labels", "yolo_world", "detector")
 
@@ -52,7 +53,7 @@ class PrelabelConfig:
         return problems
 
 
-def make_labeller(config: PrelabelConfig, detect=None, ball_share: float = 0.625) -> Labeller:
+def make_labeller(config: PrelabelConfig, detect=None, ball_share: float = BALL_SHARE) -> Labeller:
     """The configured backend; ``detect`` (the ``detect`` section, a DetectConfig) and ``ball_share``
     (``patches.ball_share``) are backend detector's candidates and trained scale."""
     if config.backend == "detector":
@@ -116,7 +117,7 @@ class PrelabelResult:
 
 
 def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Path | None = None,
-             progress: bool = True, detect=None, ball_share: float = 0.625) -> PrelabelResult:
+             progress: bool = True, detect=None, ball_share: float = BALL_SHARE) -> PrelabelResult:
     """Label every frame of the store at ``frames_dir``; write the labels table to ``out``.
     ``detect``, ``ball_share``: see :func:`make_labeller`."""
     start = time.perf_counter()

@@ -38,10 +38,13 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, ball_candidates, segment
 from pipeline.limits import setting
-from pipeline.windows import ball_window, hard_candidates
+from pipeline.windows import BALL_SHARE, ball_window, hard_candidates
 
 GENERATORS = ("learned", "classical", "sliding")
 MIN_SIDE = 8.0  # px: smaller windows hold too little of a ball to classify
+LEARNED_SCALES = (0.7, 1.0, 1.4, 2.0)  # the detect params' defaults, also those of the generators
+CLASSICAL_SCALES = (0.8, 1.25, 2.0)
+MAX_CANDIDATES = 64
 
 
 @dataclass
@@ -51,10 +54,10 @@ class DetectConfig:
     proposals: str = setting("learned", choices=GENERATORS)  # candidate generator: learned, classical or sliding
     proposer: str = "models/proposer.pt"  # learned: the proposer stage's checkpoint
     # window side x the proposed ball's
-    learned_scales: list[float] = setting(factory=lambda: [0.7, 1.0, 1.4, 2.0], gt=0, nonempty=True)
+    learned_scales: list[float] = setting(factory=lambda: list(LEARNED_SCALES), gt=0, nonempty=True)
     # window side x blob size
-    classical_scales: list[float] = setting(factory=lambda: [0.8, 1.25, 2.0], gt=0, nonempty=True)
-    max_candidates: int = setting(64, ge=1)  # learned / classical windows per frame at most (strongest first)
+    classical_scales: list[float] = setting(factory=lambda: list(CLASSICAL_SCALES), gt=0, nonempty=True)
+    max_candidates: int = setting(MAX_CANDIDATES, ge=1)  # learned / classical windows per frame at most (best first)
     # window side / frame height
     sliding_scales: list[float] = setting(factory=lambda: [0.05, 0.1, 0.2, 0.4], gt=0, le=1, nonempty=True)
     sliding_stride: float = setting(0.5, gt=0, le=1)  # sliding window step / side
@@ -91,7 +94,7 @@ class ClassicalProposals:
 
     name = "classical"
 
-    def __init__(self, scales=(0.8, 1.25, 2.0), max_candidates: int = 64, ball_share: float = 0.625,
+    def __init__(self, scales=CLASSICAL_SCALES, max_candidates: int = MAX_CANDIDATES, ball_share: float = BALL_SHARE,
                  classical: ClassicalConfig | None = None):
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
@@ -138,7 +141,8 @@ class LearnedProposals:
 
     name = "learned"
 
-    def __init__(self, proposer, scales=(0.7, 1.0, 1.4, 2.0), max_candidates: int = 64, ball_share: float = 0.625):
+    def __init__(self, proposer, scales=LEARNED_SCALES, max_candidates: int = MAX_CANDIDATES,
+                 ball_share: float = BALL_SHARE):
         """``proposer``: a BallProposer, the proposer stage's checkpoint or its exported ``.onnx``."""
         self.scales = [float(s) for s in scales]
         self.max_candidates = max_candidates
@@ -227,7 +231,7 @@ class SlidingProposals:
         return self._cache[key].copy()
 
 
-def make_generator(config: DetectConfig, ball_share: float = 0.5):
+def make_generator(config: DetectConfig, ball_share: float = BALL_SHARE):
     """The configured candidate generator; ``ball_share``: ``patches.ball_share`` (the ball's
     diameter over the window side that the model was trained on)."""
     if config.proposals == "learned":

@@ -29,6 +29,7 @@ def crop(rgb: np.ndarray, x0: float, y0: float, side: float, size: int) -> np.nd
     return cv2.warpAffine(rgb, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+BALL_SHARE = 0.625  # ball diameter / window side a model is trained at (patches.ball_share's default)
 CENTRE_MARGIN = 0.05  # a positive's ball centre lies at least this far (share of the side) inside its patch
 
 
