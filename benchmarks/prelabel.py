@@ -5,8 +5,8 @@ the labeller's ball precision / recall / F1 on the real RoboEireann frames.
 
 Targets: the classical labeller at least 30 frames/s per core; patch cutting at least 10x the
 labeller's frame rate, so it is never the slow stage; on real frames ball F1 >= 0.65 at box IoU
-0.5 (issue 16). The real-frames rows compare the default settings with version 2's, measured in
-the same run (skipped, saying why, where the frames are absent).
+0.5 (issue 16). The real-frames rows compare the default settings with versions 3's and 2's,
+measured in the same run (skipped, saying why, where the frames are absent).
 
 Both figures are compute only, on frames already in memory: neither includes the frames store's
 PNG decode, which both stages pay once per frame in the pipeline; it is timed on its own (and a
@@ -69,9 +69,10 @@ def best_of(repeat: int, run) -> tuple[float, object]:
     return best, result
 
 
-# The settings that version 3 changed, as version 2 had them.
-VERSION_2 = {"max_ball_radius": 70.0, "score_threshold": 0.6, "ball_dark_ratio": 0.8, "field_dark_ratio": 0.45,
-             "field_bright_ratio": math.inf}
+# The settings that version 4 changed, as version 3 had them; and those version 3 changed, as version 2 had them.
+VERSION_3 = {"refine_reach": 2.0, "region_margin": 1}
+VERSION_2 = {**VERSION_3, "max_ball_radius": 70.0, "score_threshold": 0.6, "ball_dark_ratio": 0.8,
+             "field_dark_ratio": 0.45, "field_bright_ratio": math.inf}
 
 
 def real_quality(labeller: ClassicalLabeller, frames: dict[str, np.ndarray], labels: pd.DataFrame
@@ -104,7 +105,8 @@ def report_real(data: Path) -> None:
           "ball boxes matched at IoU 0.5")
     print("| settings | frames/s per core | precision | recall | F1 |")
     print("|---|---|---|---|---|")
-    for name, config in (("default (version 3)", ClassicalConfig()), ("version 2", ClassicalConfig(**VERSION_2))):
+    for name, config in (("default (version 4)", ClassicalConfig()), ("version 3", ClassicalConfig(**VERSION_3)),
+                         ("version 2", ClassicalConfig(**VERSION_2))):
         fps, precision, recall, f1 = real_quality(ClassicalLabeller(config), frames, labels)
         print(f"| {name} | {fps:.1f} | {precision:.3f} | {recall:.3f} | {f1:.3f} |")
 

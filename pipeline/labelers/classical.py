@@ -10,11 +10,14 @@ Needs no weights, so the demo pipeline runs anywhere. The algorithm, per frame:
    field's median brightness (black ball patches fall out, hard green shadows stay in) and not
    much brighter (under a camera's green cast white lines and balls share the grass's chroma,
    never its brightness).
-3. Field region: filled convex hull of the large field components; everything non-field
-   inside it is an object candidate.
+3. Field region: filled convex hull of the large field components, reaching
+   ``region_margin`` work pixels past it (a ball at the field's edge occludes the boundary the
+   hull is built from); everything non-field inside it is an object candidate.
 4. Balls: distance transform of the non-field mask; its local maxima next to dark pixels are
    circle candidates (a ball sitting on a thinner line still peaks at its centre). Each one is
-   refined at full resolution in a small ROI (inscribed circle of the non-field blob) and
+   refined at full resolution in a ROI of ``refine_reach`` candidate radii (inscribed circle
+   of the non-field blob; the refined circle may outgrow the candidate, found at a quarter of
+   the resolution, and the ring that scores its isolation must lie inside the ROI) and
    scored by black-and-white contrast, dark-patch share, low chroma, fill of the circle and
    how little of the surrounding ring is non-field (roundness / isolation). Version 2 drops
    circles under ``min_scored_radius``, discs not clearly brighter than the field, and discs
@@ -51,6 +54,8 @@ class ClassicalConfig:
     chroma_tol_min: float = 0.025  # bounds of the chroma tolerance around the field cluster
     chroma_tol_max: float = 0.07
     max_candidates: int = 25  # ball candidates refined at full resolution per frame
+    refine_reach: float = 3.0  # half-side of the region a candidate is refined in, in candidate radii
+    region_margin: int = 2  # work pixels the field region reaches past the hull of the field
     robot_min_height: float = 0.12  # of the image height
     robot_score_threshold: float = 0.35
     max_robots: int = 6
@@ -137,7 +142,7 @@ def segment(rgb: np.ndarray, cfg: ClassicalConfig) -> Segmentation | None:
     pts = np.column_stack(np.nonzero(np.isin(lab, big)))[:, ::-1].astype(np.int32)
     region = np.zeros((h, w), np.uint8)
     cv2.fillConvexPoly(region, cv2.convexHull(pts), 1)
-    region = cv2.dilate(region, np.ones((3, 3), np.uint8))
+    region = cv2.dilate(region, np.ones((2 * cfg.region_margin + 1,) * 2, np.uint8))
     nonfield = ((1 - fmask) & region).astype(np.uint8)
     dark = ((s < cfg.ball_dark_ratio * field.bright) & (nonfield > 0)).astype(np.uint8)
     return Segmentation(s, r, g, field, region, nonfield, dark, W / w, H / h)
@@ -194,7 +199,7 @@ def _ramp(x: float, lo: float, hi: float) -> float:
 
 class ClassicalLabeller:
     name = "classical"
-    version = "3"
+    version = "4"
 
     def __init__(self, config: ClassicalConfig | None = None):
         self.config = config or ClassicalConfig()
@@ -232,7 +237,7 @@ class ClassicalLabeller:
         there is nothing to refine (no object pixels near the centre, radius out of range)."""
         cfg = self.config
         H, W = rgb.shape[:2]
-        pad = 2.0 * rr + 3
+        pad = cfg.refine_reach * rr + 3
         x0, y0 = max(0, int(cx - pad)), max(0, int(cy - pad))
         x1, y1 = min(W, int(math.ceil(cx + pad))), min(H, int(math.ceil(cy + pad)))
         roi = rgb[y0:y1, x0:x1]

@@ -149,3 +149,24 @@ def test_roboeireann_recall():
     print(f"RoboEireann recall {tp / n:.2f} ({tp}/{n})")
     assert tp / n >= ROBO_RECALL_FLOOR
 
+
+
+def test_a_candidate_found_too_small_is_refined_to_the_whole_ball():
+    """The segmentation runs at a quarter of the resolution and its candidate can be half the
+    ball (a white piece between dark patches): refinement in ``refine_reach`` candidate radii
+    still finds the whole disc, where the 2 radii of version 3 cut it off."""
+    import cv2
+
+    from pipeline.labelers.classical import segment
+
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    rgb[...] = (40, 140, 50)
+    cv2.circle(rgb, (320, 240), 30, (235, 235, 235), -1)
+    for dx, dy in ((0, 0), (17, 9), (-15, 12), (4, -18)):
+        cv2.circle(rgb, (320 + dx, 240 + dy), 5, (25, 25, 25), -1)
+    field = segment(rgb, ClassicalConfig()).field
+    refined = ClassicalLabeller().ball_evidence(rgb, 320.0, 240.0, 12.0, field)
+    assert refined is not None and abs(refined.r - 30) <= 2.5
+    assert abs(refined.cx - 320) <= 2 and abs(refined.cy - 240) <= 2
+    cut = ClassicalLabeller(ClassicalConfig(refine_reach=2.0)).ball_evidence(rgb, 320.0, 240.0, 12.0, field)
+    assert cut is None or cut.r < 27
