@@ -9,7 +9,8 @@ resolves far balls, the coarse one sees a near ball whole. Every cell of the 1/8
 four numbers, CenterNet-style:
 
     0: logit that a ball's centre lies in the cell
-    1, 2: the centre's offset inside the cell (x, y, in cells, 0..1)
+    1, 2: the centre's offset inside the cell (x, y, in cells, 0..1; beyond for a ball whose
+          centre lies outside the frame, at the edge cell nearest it)
     3: log of the ball's radius in input pixels
 
 Trained with the penalty-reduced focal loss of CornerNet / CenterNet on a Gaussian around each
@@ -116,9 +117,11 @@ def heatmap_targets(balls: torch.Tensor, grid: tuple[int, int], near: float = 0.
     device = balls.device
     valid = torch.isfinite(balls).all(-1)
     b = torch.nan_to_num(balls)
-    gx = (b[..., 0] / STRIDE).floor().long()
-    gy = (b[..., 1] / STRIDE).floor().long()
-    valid &= (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)  # centre outside the frame: no target
+    # A ball cut by the frame's edge with its centre outside belongs to the edge cell nearest its
+    # centre (the offset then reaches past the cell): without a target its visible part would
+    # train as background.
+    gx = (b[..., 0] / STRIDE).floor().long().clamp(0, cols - 1)
+    gy = (b[..., 1] / STRIDE).floor().long().clamp(0, rows - 1)
     ys = (torch.arange(rows, device=device, dtype=torch.float32) + 0.5) * STRIDE
     xs = (torch.arange(cols, device=device, dtype=torch.float32) + 0.5) * STRIDE
     sd = torch.clamp(b[..., 2] / 3, min=STRIDE / 2)
@@ -171,8 +174,8 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
                    shift: float = 20.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Training views of a batch: horizontal flip, a zoom about a random point (log-uniform in
     ``zoom``: below 1 far balls are made from near ones, the frame's edge replicated outward),
-    brightness gain and a per-channel shift. Balls [N, M, 3] follow; one whose centre leaves
-    the view becomes padding (NaN). All draws come from ``generator``, on the CPU."""
+    brightness gain and a per-channel shift. Balls [N, M, 3] follow; one that leaves the view
+    whole (its centre more than r past an edge) becomes padding (NaN). All draws come from ``generator``, on the CPU."""
     n, _, height, width = frames.shape
     device = frames.device
 
@@ -196,7 +199,8 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
     b[..., 0] = ((b[..., 0] / width * 2 - 1 - tx[:, None]) * s[:, None] + 1) / 2 * width
     b[..., 1] = ((b[..., 1] / height * 2 - 1 - ty[:, None]) * s[:, None] + 1) / 2 * height
     b[..., 2] = b[..., 2] * s[:, None]
-    gone = (b[..., 0] < 0) | (b[..., 0] >= width) | (b[..., 1] < 0) | (b[..., 1] >= height)
+    r = b[..., 2]
+    gone = (b[..., 0] < -r) | (b[..., 0] >= width + r) | (b[..., 1] < -r) | (b[..., 1] >= height + r)
     b[gone] = float("nan")
     x = x * uniform(gain[0], gain[1], n, 1, 1, 1) + uniform(-shift, shift, n, 3, 1, 1)
     return x.clamp_(0, 255), b

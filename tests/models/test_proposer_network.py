@@ -61,13 +61,27 @@ def test_cells_beside_a_near_balls_centre_regress_its_centre_and_size():
     assert torch.allclose(circles[0, 0], torch.tensor([20.0, 13.0, 24.0]), atol=1e-4)
 
 
-def test_a_shared_cell_regresses_the_nearer_ball_and_outside_centres_have_no_target():
-    balls = torch.tensor([[[9.0, 9.0, 2.0], [10.0, 10.0, 6.0], [-3.0, 5.0, 4.0]]])
+def test_a_shared_cell_regresses_the_nearer_ball_and_no_ball_is_no_target():
+    balls = torch.tensor([[[9.0, 9.0, 2.0], [10.0, 10.0, 6.0]]])
     t = heatmap_targets(balls, (2, 2))
     assert t["centre"].sum() == 1
     assert t["reg"][0, 2, 1, 1] == pytest.approx(math.log(6.0))
     empty = heatmap_targets(torch.full((1, 2, 3), NAN), (2, 2))
     assert empty["heat"].sum() == 0 and not empty["centre"].any()
+
+
+def test_a_ball_cut_by_the_frame_edge_is_held_by_the_edge_cell_nearest_its_centre():
+    """Centre 3 px left of and 4 px below the frame (a ball at a robot's feet in the lower
+    camera): its target is the bottom-left cell, whose offset reaches past the cell, so the
+    peak there decodes to the true centre; without it the visible part would train as background."""
+    rows, cols = 3, 4
+    ball = torch.tensor([[[-3.0, rows * STRIDE + 4.0, 10.0]]])
+    t = heatmap_targets(ball, (rows, cols))
+    assert t["centre"].sum() == 1 and t["centre"][0, rows - 1, 0]
+    assert torch.allclose(t["reg"][0, :, rows - 1, 0], torch.tensor([-3.0 / STRIDE, 4.0 / STRIDE + 1, math.log(10.0)]))
+    maps = torch.cat([torch.where(t["centre"], 8.0, -8.0)[:, None], t["reg"]], 1)
+    circles, _ = peaks(maps, 1)
+    assert torch.allclose(circles[0, 0], ball[0, 0], atol=1e-4)
 
 
 def test_focal_loss_is_low_for_the_right_map_and_high_for_the_wrong_one():
@@ -108,10 +122,32 @@ def test_augmented_balls_follow_their_pixels():
         if not math.isfinite(cx):
             assert not (out[i] > 200).any()  # the disc left the view along with its label
             continue
+        if not (0 <= cx < w and 0 <= cy < h):
+            continue  # cut by the view's edge: the next test
         mask = out[i, 0] > 127
         ys, xs = torch.nonzero(mask, as_tuple=True)
         assert abs(xs.float().mean().item() + 0.5 - cx) < 1.5 and abs(ys.float().mean().item() + 0.5 - cy) < 1.5
         assert abs(math.sqrt(mask.sum().item() / math.pi) - r) < 1.5
+
+
+def test_a_ball_cut_by_the_views_edge_keeps_its_label_while_any_of_it_shows():
+    """A disc whose centre lies 2 px left of the frame: through flips and zooms its label stays
+    exactly while some of its pixels are in the view, and disappears with the last of them."""
+    h, w = 96, 128
+    frames = torch.zeros(32, 3, h, w)
+    yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    frames[:, :, ((xx + 1.5) ** 2 + (yy + 0.5 - 40) ** 2) <= 64] = 255.0
+    balls = torch.tensor([[-2.0, 40.0, 8.0]]).repeat(32, 1, 1)
+    out, moved = augment_frames(frames, balls, torch.Generator().manual_seed(0), zoom=(0.5, 2.0),
+                                gain=(1.0, 1.0), shift=0.0)
+    kept = torch.isfinite(moved[:, 0, 0])
+    assert 0 < kept.sum() < 32  # both cases occur
+    for i in range(32):
+        visible = (out[i, 0] > 127).sum().item()
+        if kept[i]:
+            assert visible > 0
+        else:
+            assert (out[i, 0] > 200).sum().item() == 0
 
 
 def test_the_task_trains_the_proposer_to_find_a_disc():
