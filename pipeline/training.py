@@ -259,7 +259,8 @@ class FrameData(_InMemory):
         for i, b in enumerate(balls):
             padded[i, :len(b)] = b
         stacked = np.stack(images) if images else np.zeros((0, height, width, 3), np.uint8)
-        return cls(torch.from_numpy(stacked).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(padded),
+        # NCHW view of the NHWC stack = channels_last, as PatchData holds its patches.
+        return cls(torch.from_numpy(stacked).permute(0, 3, 1, 2), torch.from_numpy(padded),
                    np.asarray(ids, dtype=str))
 
 
@@ -429,7 +430,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     if len(train) == 0 or len(val) == 0:
         raise PipelineError(f"training needs data in both splits; got {len(train)} train, {len(val)} val")
     train, val = train.to(device), val.to(device)
-    model.to(device)
+    model.to(device, memory_format=torch.channels_last)  # the batches' layout: the proposer steps ~1.2x faster on a CPU
 
     # The budget and the optimization.
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))

@@ -41,17 +41,18 @@ def test_window_coverage_names_the_cause_of_each_miss():
 
 
 def test_frame_data_resizes_frames_and_scales_their_balls():
-    frames = [("a", np.zeros((480, 640, 3), np.uint8)), ("b", np.full((240, 320, 3), 7, np.uint8)),
+    frames = [("a", np.zeros((480, 640, 3), np.uint8)), ("b", np.full((240, 320, 3), (7, 8, 9), np.uint8)),
               ("c", np.zeros((480, 640, 3), np.uint8))]
     circles = {"a": np.array([[320.0, 240.0, 20.0], [10.0, 20.0, 4.0]]), "b": np.array([[100.0, 50.0, 8.0]])}
     data = FrameData.from_frames(frames, circles, (320, 240))
     assert data.images.shape == (3, 3, 240, 320) and data.images.dtype == torch.uint8
+    assert data.images.is_contiguous(memory_format=torch.channels_last)  # the layout fit trains in
     assert torch.allclose(data.balls[0], torch.tensor([[160.0, 120.0, 10.0], [5.0, 10.0, 2.0]]))
     assert torch.allclose(data.balls[1, 0], torch.tensor([100.0, 50.0, 8.0])) and data.balls[1, 1].isnan().all()
     assert data.balls[2].isnan().all()  # a frame without balls: padding only
     assert data.labels_np.tolist() == [1, 1, 0]
     images, labels = data.subset([2, 1]).batch(np.array([1]))
-    assert images[0, 0, 0, 0] == 7 and torch.allclose(labels["balls"][0, 0], torch.tensor([100.0, 50.0, 8.0]))
+    assert images[0, :, 0, 0].tolist() == [7, 8, 9] and torch.allclose(labels["balls"][0, 0], torch.tensor([100.0, 50.0, 8.0]))
 
 
 def test_params_are_checked():

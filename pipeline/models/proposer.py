@@ -203,7 +203,7 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
     gone = (b[..., 0] < -r) | (b[..., 0] >= width + r) | (b[..., 1] < -r) | (b[..., 1] >= height + r)
     b[gone] = float("nan")
     x = x * uniform(gain[0], gain[1], n, 1, 1, 1) + uniform(-shift, shift, n, 3, 1, 1)
-    return x.clamp_(0, 255), b
+    return x.clamp_(0, 255).contiguous(memory_format=torch.channels_last), b
 
 
 class ProposalTask(Task):

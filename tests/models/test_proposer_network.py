@@ -117,6 +117,7 @@ def test_augmented_balls_follow_their_pixels():
     balls = torch.tensor([[40.5, 30.5, 6.0]]).repeat(8, 1, 1)
     g = torch.Generator().manual_seed(3)
     out, moved = augment_frames(frames, balls, g, zoom=(0.6, 1.5), gain=(1.0, 1.0), shift=0.0)
+    assert out.is_contiguous(memory_format=torch.channels_last)  # the layout the proposer trains in
     for i in range(8):
         cx, cy, r = moved[i, 0].tolist()
         if not math.isfinite(cx):
