@@ -52,7 +52,8 @@ def test_frame_data_resizes_frames_and_scales_their_balls():
     assert data.balls[2].isnan().all()  # a frame without balls: padding only
     assert data.labels_np.tolist() == [1, 1, 0]
     images, labels = data.subset([2, 1]).batch(np.array([1]))
-    assert images[0, :, 0, 0].tolist() == [7, 8, 9] and torch.allclose(labels["balls"][0, 0], torch.tensor([100.0, 50.0, 8.0]))
+    assert images[0, :, 0, 0].tolist() == [7, 8, 9]  # R, G, B: the NHWC stack read as NCHW
+    assert torch.allclose(labels["balls"][0, 0], torch.tensor([100.0, 50.0, 8.0]))
 
 
 def test_params_are_checked():
