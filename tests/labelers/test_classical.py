@@ -5,11 +5,12 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from pipeline.labelers.base import Detection
-from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller
+from pipeline.labelers.classical import ClassicalConfig, ClassicalLabeller, segment
 from pipeline.simulate.render import simulate_sequence
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
@@ -150,15 +151,10 @@ def test_roboeireann_recall():
     assert tp / n >= ROBO_RECALL_FLOOR
 
 
-
 def test_a_candidate_found_too_small_is_refined_to_the_whole_ball():
     """The segmentation runs at a quarter of the resolution and its candidate can be half the
     ball (a white piece between dark patches): refinement in ``refine_reach`` candidate radii
     still finds the whole disc, where the 2 radii of version 3 cut it off."""
-    import cv2
-
-    from pipeline.labelers.classical import segment
-
     rgb = np.zeros((480, 640, 3), np.uint8)
     rgb[...] = (40, 140, 50)
     cv2.circle(rgb, (320, 240), 30, (235, 235, 235), -1)
