@@ -74,7 +74,8 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
               **{k: v for k, v in (train_overrides or {}).items() if v is not None}}
     train, problems = build_checked(TrainConfig, values, "train")
     config = PretrainConfig(task=task, task_params=task_section, train=train, model=pretext.model_config())
-    problems += [f"pretext.{p}" for p in config.validate()]
+    # build_checked has reported the train settings' problems; validate() would list them again.
+    problems += [f"pretext.{p}" for p in config.validate() if not p.startswith("train.")]
     if problems:
         raise ParamsError(problems)
     return config

@@ -17,8 +17,9 @@ What the loop guarantees:
   model returned holds the best epoch's weights, or the last epoch's (``keep: last``: a small
   validation set is a noisy judge of which epoch is best).
 * A NaN / inf loss stops training with a PipelineError naming the epoch and batch.
-* Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, lr; no wall-clock time, so a re-run writes the same file), written
-  atomically, and the same values through dvclive (``plots/metrics/*.tsv`` + ``metrics.json``).
+* Per epoch: a CSV row (epoch, train_loss, val_loss, task metrics, lr; no wall-clock time, so a
+  re-run writes the same file), written atomically, and the same values through dvclive
+  (``plots/metrics/*.tsv`` + ``metrics.json``).
 
 The state, resume, fingerprint, history, dvclive and progress bar are ``pipeline.bookkeeping``'s,
 the same for MAML's meta-training.
@@ -157,8 +158,8 @@ class _InMemory:
     def concat(self, other):
         """These items, then ``other``'s (same type; on this data's device)."""
         values = {f.name: (getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self)}
-        return type(self)(**{k: torch.cat([a, b.to(a.device)]) if isinstance(a, torch.Tensor) else np.concatenate([a, b])
-                             for k, (a, b) in values.items()})
+        return type(self)(**{k: torch.cat([a, b.to(a.device)]) if isinstance(a, torch.Tensor)
+                             else np.concatenate([a, b]) for k, (a, b) in values.items()})
 
     def _map(self, tensor: Callable, array: Callable):
         """A copy with ``tensor`` applied to every tensor field and ``array`` to the numpy ones."""

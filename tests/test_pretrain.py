@@ -20,7 +20,6 @@ from pipeline.training import TrainConfig
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=2)
 
 
-
 @pytest.fixture(scope="module")
 def splits(tmp_path_factory):
     return synthetic_splits(tmp_path_factory.mktemp("splits"))
@@ -78,6 +77,11 @@ def test_load_config_resolves_task_settings_and_overrides(tmp_path):
     with pytest.raises(ParamsError) as e:
         load_config(params, "triplet")
     assert "train.colour" in str(e.value) and "train.epochs" in str(e.value)
+    params.write_text("train: {lr: -1, batch_size: x}\n")
+    with pytest.raises(ParamsError) as e:
+        load_config(params, "edge")
+    assert e.value.problems == ["train.batch_size: expected int, got 'x'",
+                                "train.lr: must be a finite number >= 0, got -1"]  # each problem once
     params.write_text("pretext: {triplet: {marginn: 0.3}}\n")
     with pytest.raises(ParamsError, match="marginn"):
         load_config(params, "triplet")

@@ -175,7 +175,8 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
     """Training views of a batch: horizontal flip, a zoom about a random point (log-uniform in
     ``zoom``: below 1 far balls are made from near ones, the frame's edge replicated outward),
     brightness gain and a per-channel shift. Balls [N, M, 3] follow; one that leaves the view
-    whole (its centre more than r past an edge) becomes padding (NaN). All draws come from ``generator``, on the CPU."""
+    whole (its centre more than r past an edge) becomes padding (NaN). All draws come from
+    ``generator``, on the CPU."""
     n, _, height, width = frames.shape
     device = frames.device
 
