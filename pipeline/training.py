@@ -318,7 +318,8 @@ class FitResult:
 
 
 def _fingerprint(task: Task, config: TrainConfig) -> dict:
-    """What a resumed run must share with the saved one: the task, its settings and the maths-relevant training settings."""
+    """What a resumed run must share with the saved one: the task, its settings and the training
+    settings that change the maths."""
     settings = {k: v for k, v in asdict(config).items() if k not in _RESUMABLE_CHANGES}
     params = {k: v for k, v in vars(task).items() if isinstance(v, (int, float, str, bool))}
     return {"task": task.name, "task_params": params, "train": settings}
