@@ -42,14 +42,17 @@ class PretrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def validate(self) -> list[str]:
-        problems = [] if self.task in TASKS else [f"task: unknown task {self.task!r} (known: {sorted(TASKS)})"]
-        problems += [f"train.{p}" for p in problems_of(self.train)]
-        if self.task in TASKS:
-            try:
-                TASKS[self.task](**self.task_params)
-            except (TypeError, ValueError) as e:
-                problems.append(f"{self.task}: bad task settings {self.task_params} ({e})")
-        return problems
+        return [f"train.{p}" for p in problems_of(self.train)] + self.task_problems()
+
+    def task_problems(self) -> list[str]:
+        """The task's own problems (validate() without the train settings')."""
+        if self.task not in TASKS:
+            return [f"task: unknown task {self.task!r} (known: {sorted(TASKS)})"]
+        try:
+            TASKS[self.task](**self.task_params)
+        except (TypeError, ValueError) as e:
+            return [f"{self.task}: bad task settings {self.task_params} ({e})"]
+        return []
 
     def build_task(self):
         return TASKS[self.task](**self.task_params)
@@ -74,8 +77,7 @@ def load_config(params_path: str | Path, task: str, train_overrides: dict | None
               **{k: v for k, v in (train_overrides or {}).items() if v is not None}}
     train, problems = build_checked(TrainConfig, values, "train")
     config = PretrainConfig(task=task, task_params=task_section, train=train, model=pretext.model_config())
-    # build_checked has reported the train settings' problems; validate() would list them again.
-    problems += [f"pretext.{p}" for p in config.validate() if not p.startswith("train.")]
+    problems += [f"pretext.{p}" for p in config.task_problems()]  # build_checked listed the train ones
     if problems:
         raise ParamsError(problems)
     return config

@@ -432,7 +432,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     if len(train) == 0 or len(val) == 0:
         raise PipelineError(f"training needs data in both splits; got {len(train)} train, {len(val)} val")
     train, val = train.to(device), val.to(device)
-    model.to(device, memory_format=torch.channels_last)  # the batches' layout: the proposer steps ~1.2x faster on a CPU
+    model.to(device, memory_format=torch.channels_last)  # the batches' layout; faster on a CPU (README)
 
     # The budget and the optimization.
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))
