@@ -3,8 +3,8 @@
 
 simulate:            # the built-in demo data (a fresh clone has no robot logs)
   seed: 2025
-  logs: 24           # log i: environment i mod 4, format (i div 4) mod 2 (six logs per condition)
-  frames_per_log: 300  # 30 Hz time steps (10 s); each gives one upper (640x480) and one lower (320x240) image
+  logs: 48           # log i: environment i mod 4, format (i div 4) mod 2 (twelve logs per condition)
+  frames_per_log: 150  # 30 Hz time steps (5 s); each gives one upper (640x480) and one lower (320x240) image
   environments: [indoor, outdoor_sun, dusk, white_balance]
   formats: [bhuman, mcap]
   mcap_schema: foxglove_compressed   # or foxglove_raw, ros2_image, ros2_compressed
@@ -77,7 +77,7 @@ pretext:
 train:                   # the one training loop (pretext, fine-tuning)
   epochs: 10
   steps: 400             # > 0: a budget of optimizer steps instead of epochs (pretext tasks; fine-tuning sets its own)
-  batch_size: 64         # the demo's ~4,600 train patches: 72 steps an epoch
+  batch_size: 64         # the demo's ~4,500 train patches: 70 steps an epoch
   lr: 0.002
   weight_decay: 0.0001
   schedule: cosine       # or constant; per step, after warmup
