@@ -440,7 +440,8 @@ def main(argv=None) -> int:
                         help="override a setting of params.yaml for the pipeline's recipe (repeatable)")
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--only-folds", type=int, nargs="*", help="run these folds (0-based) of --folds only")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                        help="training seeds of both recipes: the spread is over folds and seeds")
     parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")
     parser.add_argument("--inits", nargs="+", default=[finetune_stage.RANDOM], metavar="INIT",
                         help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
