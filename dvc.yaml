@@ -18,6 +18,7 @@ stages:
       - pipeline/meta_learning.py
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/params.py
       - pipeline/patchset.py
       - pipeline/plots.py
@@ -55,6 +56,7 @@ stages:
       - reports/params/check.json
       - pipeline/imaging.py
       - pipeline/logs
+      - pipeline/numerics.py
       - pipeline/schema.py
       - pipeline/simulate
       - pipeline/store.py
@@ -74,6 +76,7 @@ stages:
       - pipeline/frames.py
       - pipeline/imaging.py
       - pipeline/logs
+      - pipeline/numerics.py
       - pipeline/schema.py
       - pipeline/store.py
     params:
@@ -94,6 +97,7 @@ stages:
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/prelabel.py
@@ -120,6 +124,7 @@ stages:
       - data/frames
       - data/labels/pseudo.parquet
       - pipeline/imaging.py
+      - pipeline/numerics.py
       - pipeline/patches.py
       - pipeline/patchset.py
       - pipeline/schema.py
@@ -142,6 +147,7 @@ stages:
       - pipeline/labelers
       - pipeline/labels.py
       - pipeline/metrics.py
+      - pipeline/numerics.py
       - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
@@ -162,6 +168,7 @@ stages:
       - pipeline/labelers/from_files.py
       - pipeline/labels.py
       - pipeline/metrics.py
+      - pipeline/numerics.py
       - pipeline/refine.py
       - pipeline/schema.py
       - pipeline/store.py
@@ -182,6 +189,7 @@ stages:
       - data/frames
       - data/labels/refined
       - pipeline/imaging.py
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/schema.py
       - pipeline/split.py
@@ -211,6 +219,7 @@ stages:
         - pipeline/imaging.py
         - pipeline/kernels
         - pipeline/models
+        - pipeline/numerics.py
         - pipeline/patchset.py
         - pipeline/plots.py
         - pipeline/pretext
@@ -254,6 +263,7 @@ stages:
       - pipeline/maml.py
       - pipeline/meta_learning.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/pretext
@@ -294,6 +304,7 @@ stages:
       - pipeline/imaging.py
       - pipeline/kernels
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/schema.py
@@ -338,6 +349,7 @@ stages:
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/schema.py
@@ -378,6 +390,7 @@ stages:
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/proposals.py
@@ -427,6 +440,7 @@ stages:
       - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/metrics.py
+      - pipeline/numerics.py
       - pipeline/plots.py
       - pipeline/report.py
       - pipeline/reporting
@@ -462,6 +476,7 @@ stages:
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/proposals.py
@@ -515,6 +530,7 @@ stages:
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/overlays.py
       - pipeline/patchset.py
       - pipeline/proposals.py
@@ -553,6 +569,7 @@ stages:
       - pipeline/logs
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/overlays.py
       - pipeline/patchset.py
       - pipeline/proposals.py
@@ -591,6 +608,7 @@ stages:
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
+      - pipeline/numerics.py
       - pipeline/proposals.py
       - pipeline/schema.py
       - pipeline/store.py

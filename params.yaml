@@ -86,7 +86,7 @@ train:                   # the one training loop (pretext, fine-tuning)
   seed: 0
   device: auto           # auto = CUDA when present
   amp: true              # mixed precision, CUDA only
-  threads: 0             # 0 = torch's default
+  threads: 2             # fixed, so a study trains the same bytes on any machine; 0 = every core (results then follow the core count)
   fused_kernels: true    # CPU: fused C++ kernel for the separable layers (built on first use; falls back)
   max_batches_per_epoch: 0   # 0 = all
 
@@ -115,7 +115,7 @@ maml:                    # meta-learning over deployment conditions -> models/pr
   checkpoint_every: 10
   seed: 0
   device: auto
-  threads: 0             # 0 = torch's default (both cores: 40 iterations in ~20 s)
+  threads: 2             # fixed, as train.threads (both cores of this machine: 40 iterations in ~20 s); 0 = every core
 
 finetune:                # one finetune@<init>-<seed> stage per pair
   inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt

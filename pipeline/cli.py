@@ -599,6 +599,9 @@ def _terminate(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pipeline import numerics
+
+    numerics.pin()  # before any command imports torch
     args = build_parser().parse_args(argv)
     previous = None
     if threading.current_thread() is threading.main_thread():

@@ -1,7 +1,11 @@
-"""Shared by every test: torch on one thread."""
+"""Shared by every test: the pinned numeric paths (as every command runs), torch on one thread."""
 
-import pytest
-import torch
+from pipeline import numerics
+
+numerics.pin()  # before torch starts
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

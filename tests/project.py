@@ -3,13 +3,23 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
+# DVC through the running interpreter, not whatever `dvc` PATH finds (none in an unactivated venv).
+DVC = [sys.executable, "-m", "dvc"]
+
+
+def tool_env() -> dict[str, str]:
+    """The environment with this interpreter's folder first on PATH, so that the stages' `python
+    -m pipeline` under DVC is the interpreter running the tests, activated or not."""
+    return {**os.environ, "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])}
 
 
 def set_params(repo: Path, sections: dict) -> None:

@@ -10,6 +10,7 @@ import subprocess
 
 import pytest
 import torch
+from project import DVC
 from torch import nn
 
 from pipeline.bookkeeping import Best, Live, RunBook, load_state, torch_threads
@@ -96,7 +97,7 @@ def test_dvclive_logs_in_a_git_repository_without_commits(tmp_path, monkeypatch)
     if shutil.which("git") is None:
         pytest.skip("git is not installed")
     subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
-    subprocess.run(["dvc", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run([*DVC, "init", "-q"], cwd=tmp_path, check=True)
     monkeypatch.chdir(tmp_path)
     with pytest.warns(UserWarning, match="dvclive could not look at the Git"):
         live = Live(tmp_path / "live", [{"epoch": 0, "train_loss": 1.0, "val_loss": 2.0}])

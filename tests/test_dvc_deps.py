@@ -2,7 +2,8 @@
 
 DVC re-runs a stage only when one of its deps changed, so a module a stage imports but does not
 list is a change DVC never sees: stale models with a green `dvc status`. The code a command runs
-is read from the source, not from a run: the command's handler in ``pipeline/cli.py``, the
+is read from the source, not from a run: the command's handler in ``pipeline/cli.py`` and its
+``main`` (which pins the numeric paths before every command), the
 ``pipeline`` modules it imports (at the top or inside functions) and, transitively, theirs.
 """
 
@@ -34,8 +35,9 @@ def code_of(handler) -> set[str]:
     """Repository paths of every pipeline module the handler's body reaches."""
     source = (PACKAGE / "cli.py").read_text()
     tree = ast.parse(source)
-    function = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == handler.__name__)
-    todo = list(imported_modules(function, "pipeline"))
+    todo = []
+    for function in (n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name in (handler.__name__, "main")):
+        todo.extend(imported_modules(function, "pipeline"))  # main's: what it does before every command
     seen: set[Path] = set()
     while todo:
         name = todo.pop()

@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import yaml
-from project import make_project, set_params
+from project import DVC, make_project, set_params, tool_env
 
 from pipeline import schema
 from pipeline.store import FramesStore, read_table
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow
 
 
 def run(cmd: list[str], cwd: Path) -> str:
-    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900, env=tool_env())
     assert done.returncode == 0, f"{' '.join(cmd)} failed:\n{done.stdout}\n{done.stderr}"
     return done.stdout + done.stderr
 
@@ -37,7 +37,7 @@ def project(tmp_path: Path) -> Path:
 
 
 def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(project: Path):
-    out = run(["dvc", "repro", "extract"], project)
+    out = run([*DVC, "repro", "extract"], project)
     assert "Running stage 'simulate'" in out and "Running stage 'extract'" in out
     store = FramesStore(project / "data" / "frames")
     # 4 logs x 20 steps, every 10th upper image + the lower after it: 4 x (2 + 2).
@@ -51,17 +51,17 @@ def test_dvc_repro_extract_runs_simulate_then_extract_and_is_then_up_to_date(pro
     assert (joined["camera"] == joined["camera_truth"]).all()
     assert (joined["timestamp_ns"] == joined["timestamp_ns_truth"]).all()
     lock = (project / "dvc.lock").read_text()
-    again = run(["dvc", "repro", "extract"], project)
+    again = run([*DVC, "repro", "extract"], project)
     assert "Running stage" not in again
     assert (project / "dvc.lock").read_text() == lock
-    status = run(["dvc", "status", "extract"], project)
+    status = run([*DVC, "status", "extract"], project)
     assert "up to date" in status
 
 
 def test_dvc_repro_split_then_share_the_splits_through_a_remote(project: Path, tmp_path: Path):
     # Six logs per condition's worth of groups: 3 per condition over 2 conditions -> 1/1/1 each.
     set_params(project, dict(simulate={"logs": 6, "frames_per_log": 60}, extract={"every_nth": 10}))
-    out = run(["dvc", "repro", "split"], project)
+    out = run([*DVC, "repro", "split"], project)
     for stage in ("simulate", "extract", "prelabel", "demo-refined", "refine", "split"):
         assert f"Running stage '{stage}'" in out
     splits = project / "data" / "splits"
@@ -74,13 +74,13 @@ def test_dvc_repro_split_then_share_the_splits_through_a_remote(project: Path, t
 
     # A teammate's round trip: push to a remote, lose the data and the cache, pull it back.
     remote = tmp_path / "remote"
-    run(["dvc", "remote", "add", "-d", "team", str(remote)], project)
-    run(["dvc", "push", "split"], project)
+    run([*DVC, "remote", "add", "-d", "team", str(remote)], project)
+    run([*DVC, "push", "split"], project)
     shutil.rmtree(splits)
     shutil.rmtree(project / ".dvc" / "cache")
-    run(["dvc", "pull", "split"], project)
+    run([*DVC, "pull", "split"], project)
     assert {p.name: p.read_bytes() for p in splits.iterdir()} == before
-    assert "up to date" in run(["dvc", "status", "split"], project)
+    assert "up to date" in run([*DVC, "status", "split"], project)
 
 
 SHARED = ROOT.parent / "shared" / "data" / "spl-roboeireann"
@@ -93,7 +93,7 @@ def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
     set_params(project, dict(simulate={"logs": 1, "frames_per_log": 20, "environments": ["indoor"]},
                              extract={"input": str(SHARED / "images")}, refine={"refined": str(SHARED / "labels")},
                              split={"group_by": "sequence"}, maml={"holdout": [], "meta_iterations": 2}))
-    run(["dvc", "repro", "maml"], project)
+    run([*DVC, "repro", "maml"], project)
     manifest = pd.read_csv(project / "data" / "splits" / "manifest.csv")
     assert manifest["frame_id"].nunique() == 291
     per_ball = yaml.safe_load((project / "params.yaml").read_text())["patches"]["positives_per_ball"]
@@ -107,7 +107,7 @@ def test_real_image_preset_splits_the_roboeireann_frames(project: Path):
 
 def test_pretext_tasks_in_params_are_the_pretrain_stages(project: Path):
     def stages() -> set[str]:
-        return {line.split()[0] for line in run(["dvc", "stage", "list"], project).splitlines() if line.strip()}
+        return {line.split()[0] for line in run([*DVC, "stage", "list"], project).splitlines() if line.strip()}
 
     assert {"pretrain@colorization", "pretrain@edge", "pretrain@triplet"} <= stages()
     set_params(project, dict(pretext={"tasks": ["edge"]}))

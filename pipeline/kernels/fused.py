@@ -34,6 +34,8 @@ from types import ModuleType
 import torch
 from torch.autograd.function import once_differentiable
 
+from pipeline.numerics import kernel_flags
+
 log = logging.getLogger(__name__)
 
 _SOURCES = [Path(__file__).parent / "csrc" / name for name in ("separable.cpp", "decoder.cpp")]
@@ -55,9 +57,9 @@ def load() -> ModuleType | None:
 
 
 def _cpu_tag() -> str:
-    """A short hash of the CPU's instruction-set flags: the build uses -march=native, so a build
-    cache shared between machines (a network home directory) must not hand one CPU's binary to
-    another."""
+    """A short hash of the CPU's instruction-set flags: where the build uses -march=native
+    (:func:`pipeline.numerics.kernel_flags`), a build cache shared between machines (a network home
+    directory) must not hand one CPU's binary to another."""
     flags = platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -70,10 +72,11 @@ def _cpu_tag() -> str:
     return hashlib.sha1(flags.encode()).hexdigest()[:8]
 
 
-# -march=native: compiled on the machine that runs it. -ffp-contract=off keeps the plain
-# (non-intrinsic) loops' rounding the same wherever they are inlined (the ReLU mask is
-# recomputed in backward and must match the forward bit for bit).
-_CFLAGS = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
+# The instruction set pinned by pipeline.numerics (the same binary's arithmetic on every x86-64
+# CPU with AVX2). -ffp-contract=off keeps the plain (non-intrinsic) loops' rounding the same
+# wherever they are inlined (the ReLU mask is recomputed in backward and must match the forward
+# bit for bit).
+_CFLAGS = ["-O3", *kernel_flags(), "-fopenmp", "-ffp-contract=off"]
 
 
 def _build_dir() -> Path:

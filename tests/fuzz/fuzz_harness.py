@@ -166,36 +166,36 @@ def damaged(draw, data: bytes, fields: list[tuple[int, int]] = (), start: int = 
     out = bytearray(data)
     fields = [f for f in fields if f[0] >= start]
     ops = draw(st.lists(st.sampled_from(["cut", "flip", "set", "field", "field", "delete", "repeat"]),
-                        min_size=1, max_size=4), label="ops")
+                        min_size=1, max_size=4))
     for op in ops:
         if not out:
             break
         if op == "cut":
-            del out[draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="cut at"):]
+            del out[draw(st.integers(min(start, len(out) - 1), len(out) - 1)):]
         elif op == "flip":
-            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="flip at")
-            out[at] ^= 1 << draw(st.integers(0, 7), label="bit")
+            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1))
+            out[at] ^= 1 << draw(st.integers(0, 7))
         elif op == "set":
-            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="set at")
-            out[at] = draw(st.integers(0, 255), label="byte")
+            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1))
+            out[at] = draw(st.integers(0, 255))
         elif op == "field":
-            if fields and draw(st.integers(0, 4), label="known field") > 0:
-                at, width = draw(st.sampled_from(list(fields)), label="size field")
+            if fields and draw(st.integers(0, 4)) > 0:
+                at, width = draw(st.sampled_from(list(fields)))
             else:
-                at = draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="field at")
-                width = draw(st.sampled_from([1, 2, 4, 8]), label="field width")
+                at = draw(st.integers(min(start, len(out) - 1), len(out) - 1))
+                width = draw(st.sampled_from([1, 2, 4, 8]))
             old = int.from_bytes(out[at : at + width].ljust(width, b"\0"), "little")
             mask = (1 << 8 * width) - 1
             value = draw(st.one_of(st.sampled_from(HUGE), st.integers(0, mask),
                                    st.integers(-64, 64).map(lambda d, old=old: old + d),
-                                   st.just(len(data)), st.just(len(data) + 1)), label="value") & mask
+                                   st.just(len(data)), st.just(len(data) + 1))) & mask
             out[at : at + width] = value.to_bytes(width, "little")[: len(out) - at]
         elif op == "delete":
-            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="delete at")
-            del out[at : at + draw(st.integers(1, 64), label="deleted")]
+            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1))
+            del out[at : at + draw(st.integers(1, 64))]
         elif op == "repeat":
-            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1), label="repeat at")
-            out[at:at] = out[at : at + draw(st.integers(1, 64), label="repeated")]
+            at = draw(st.integers(min(start, len(out) - 1), len(out) - 1))
+            out[at:at] = out[at : at + draw(st.integers(1, 64))]
     return bytes(out)
 
 

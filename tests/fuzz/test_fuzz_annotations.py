@@ -171,23 +171,23 @@ def _get(node, path):
 @st.composite
 def mutated_json(draw, doc):
     doc = copy.deepcopy(doc)
-    for _ in range(draw(st.integers(1, 3), label="mutations")):
+    for _ in range(draw(st.integers(1, 3))):
         paths = list(_paths(doc))
-        path = draw(st.sampled_from(paths), label="path")
-        op = draw(st.sampled_from(["replace", "replace", "replace", "delete", "repeat", "renumber"]), label="op")
+        path = draw(st.sampled_from(paths))
+        op = draw(st.sampled_from(["replace", "replace", "replace", "delete", "repeat", "renumber"]))
         if not path:
             if op == "replace":
-                doc = draw(NASTY, label="document")
+                doc = draw(NASTY)
             continue
         parent, key = _get(doc, path[:-1]), path[-1]
         if op == "replace":
-            parent[key] = draw(NASTY, label="value")
+            parent[key] = draw(NASTY)
         elif op == "delete":
             del parent[key]
         elif op == "repeat" and isinstance(parent, list):
             parent.insert(key, copy.deepcopy(parent[key]))
         elif op == "renumber":  # an id, image_id or category_id that points elsewhere
-            parent[key] = draw(st.sampled_from([0, 1, 2, 3, 99, "1", "2", None]), label="id")
+            parent[key] = draw(st.sampled_from([0, 1, 2, 3, 99, "1", "2", None]))
     return doc
 
 

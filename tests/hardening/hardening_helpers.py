@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import project
-from project import set_params  # noqa: F401 - re-exported for the tests
+from project import DVC, set_params, tool_env  # noqa: F401 - DVC, set_params re-exported for the tests
 
 ROOT = Path(__file__).resolve().parents[2]
 # Temporaries and backups of pipeline.store: ".<name>.<pid>.<random>.tmp", ".<name>.old-<pid>".
@@ -31,7 +31,7 @@ SMALL = {
 
 
 def run(cmd: list[str], cwd: Path, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
-    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=tool_env())
     if check:
         assert done.returncode == 0, f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
     return done
@@ -73,7 +73,7 @@ def kill_when(cmd: list[str], cwd: Path, ready: Callable[[], bool], timeout: flo
     """Start ``cmd`` in its own process group and send ``sig`` (SIGKILL: to the whole group,
     else to the command) once ``ready()`` holds (polled every 20 ms) and ``delay`` seconds more
     have passed. Returns the command's exit status, None if it ended before."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**tool_env(), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
     deadline = time.monotonic() + timeout

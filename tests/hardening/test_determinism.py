@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 import torch
 import yaml
-from hardening_helpers import copy_project, pipeline_cmd, run, set_params
+from hardening_helpers import DVC, copy_project, pipeline_cmd, run, set_params
 
 pytestmark = pytest.mark.slow
 DATA_STAGES = ("simulate", "extract", "prelabel", "patches", "demo-refined", "refine", "split")
@@ -24,7 +24,7 @@ def _outs(repo: Path) -> dict[str, dict[str, str]]:
 def test_forced_rerun_of_the_data_stages_gives_the_same_hashes(data_project: Path, tmp_path: Path):
     first = _outs(data_project)
     repo = copy_project(data_project, tmp_path / "elsewhere")  # another folder: no absolute paths in outputs
-    out = run(["dvc", "repro", "--force", "split", "patches"], repo).stdout
+    out = run([*DVC, "repro", "--force", "split", "patches"], repo).stdout
     for stage in DATA_STAGES:
         assert f"Running stage '{stage}'" in out
     assert _outs(repo) == first

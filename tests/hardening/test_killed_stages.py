@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from hardening_helpers import copy_project, kill_when, leftovers, pipeline_cmd, run, snapshot
+from hardening_helpers import DVC, copy_project, kill_when, leftovers, pipeline_cmd, run, snapshot
 
 from pipeline import store
 from pipeline.store import FramesStore
@@ -33,7 +33,7 @@ def killed_at(repo: Path, point: str, n: int, args: list[str]) -> None:
 
 
 def status(repo: Path, *stages: str) -> str:
-    return run(["dvc", "status", *stages], repo).stdout
+    return run([*DVC, "status", *stages], repo).stdout
 
 
 def test_killed_extract_keeps_the_previous_frames_store(data_project: Path, tmp_path: Path):
@@ -101,13 +101,13 @@ def test_killed_split_between_its_outputs_is_reported_and_repaired(data_project:
     left = leftovers(repo / "data", repo / "reports")
     assert [p.name.startswith(".splits.") for p in left] == [True]  # the swapped-out old splits
 
-    out = run(["dvc", "repro", "split"], repo).stdout
+    out = run([*DVC, "repro", "split"], repo).stdout
     assert snapshot(*outs) == before and "up to date" in status(repo, "split")
     # DVC restored split from its run-cache without running it: the leftover is still there
     # (harmless in data/, but see the report: a .dvcignore for these names keeps them out of
     # directory hashes). The stage's next run removes it.
     assert "Stage 'split' is cached" in out and leftovers(repo / "data", repo / "reports") == left
-    run(["dvc", "repro", "--force", "--single-item", "split"], repo)  # runs the command, not the run-cache
+    run([*DVC, "repro", "--force", "--single-item", "split"], repo)  # runs the command, not the run-cache
     assert snapshot(*outs) == before and leftovers(repo / "data", repo / "reports") == []
     assert "up to date" in status(repo, "split")
 
@@ -123,12 +123,12 @@ def test_killed_dvc_repro_is_reported_and_the_next_repro_recovers(data_project: 
     def writing() -> bool:
         return any(p.stat().st_size > 0 for p in (repo / "data").glob(".frames.*.tmp/shards/*.parquet"))
 
-    assert kill_when(["dvc", "repro", "split"], repo, writing)  # dvc and the stage's process: one group
+    assert kill_when([*DVC, "repro", "split"], repo, writing)  # dvc and the stage's process: one group
     text = status(repo, "extract")
     assert "extract" in text and "up to date" not in text
     # DVC removes a stage's outputs before running it: the locked store is gone, not half replaced.
     assert not (repo / "data" / "frames").exists() or snapshot(repo / "data" / "frames") == before
-    out = run(["dvc", "repro", "split"], repo).stdout  # no stale lock; the leftover temporary is cleaned
+    out = run([*DVC, "repro", "split"], repo).stdout  # no stale lock; the leftover temporary is cleaned
     assert "Running stage 'extract'" in out and "Running stage 'split'" in out
     assert "up to date" in status(repo, "split")
     assert leftovers(repo / "data", repo / "reports") == []
@@ -136,6 +136,6 @@ def test_killed_dvc_repro_is_reported_and_the_next_repro_recovers(data_project: 
 
     # Back to the old setting: dvc restores the first run's outputs (the same hashes as its lock).
     (repo / "params.yaml").write_text(params)
-    run(["dvc", "repro", "split"], repo)
+    run([*DVC, "repro", "split"], repo)
     assert (repo / "dvc.lock").read_text() == lock
     assert snapshot(repo / "data" / "frames") == before
