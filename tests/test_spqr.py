@@ -1,0 +1,102 @@
+"""SPQR's robot-side contract: window side, B-Human's patch extraction without interpolation,
+circles back to the image, and their published model run through it on real frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import spqr
+from pipeline.errors import InputError
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+SPQR_MODEL = SHARED / "models" / "spqr-2024"
+REAL = SHARED / "data" / "spl-roboeireann"
+
+
+def ramp(height: int = 480, width: int = 640) -> np.ndarray:
+    """A frame whose every pixel names its place: value (3 x + 7 y) mod 256."""
+    y, x = np.mgrid[:height, :width]
+    return ((3 * x + 7 * y) % 256).astype(np.uint8)
+
+
+def test_window_side_is_three_and_a_half_radii_plus_four_rounded_down_to_four():
+    assert [spqr.window_side(r) for r in (2, 10, 20.5, 3.9)] == [8, 36, 72, 16]
+
+
+def test_a_window_twice_the_patch_takes_every_second_pixel():
+    img = ramp()
+    patch = spqr.extract_patch(img, (100, 50), 64)
+    np.testing.assert_array_equal(patch, img[18:82:2, 68:132:2])
+    assert patch.dtype == np.float32
+
+
+def test_a_fractional_step_truncates_the_accumulated_position():
+    # side 36: step 9/8, exact in float32, so source index k is floor(top + 9 k / 8).
+    img = ramp()
+    patch = spqr.extract_patch(img, (300, 200), 36)
+    idx = np.floor(np.arange(32) * 9 / 8).astype(int)
+    np.testing.assert_array_equal(patch, img[np.ix_(182 + idx, 282 + idx)])
+
+
+def test_outside_the_image_is_filled_with_128():
+    img = ramp()
+    top_left = spqr.extract_patch(img, (5, 5), 32)  # window from -11: 11 rows and columns outside
+    np.testing.assert_array_equal(top_left[11:, 11:], img[:21, :21])
+    assert (top_left[:11] == 128).all() and (top_left[:, :11] == 128).all()
+    bottom_right = spqr.extract_patch(img, (635, 475), 32)  # window from 619 / 459: 11 / 11 past the edge
+    np.testing.assert_array_equal(bottom_right[:21, :21], img[459:480, 619:640])
+    assert (bottom_right[21:] == 128).all() and (bottom_right[:, 21:] == 128).all()
+
+
+def test_circles_in_patch_pixels_go_back_to_the_image():
+    got = spqr.to_image(np.array([[16.0, 16.0, 8.0], [0.0, 32.0, 4.0]]), np.array([[100, 50], [10, 20]]),
+                        np.array([64, 32]))
+    np.testing.assert_allclose(got, [[100, 50, 16], [-6, 36, 4]])
+
+
+def test_a_folder_without_the_three_files_is_refused_by_name(tmp_path):
+    (tmp_path / spqr.FILES["features"]).write_bytes(b"")
+    with pytest.raises(InputError, match=r"classification_spqr\.onnx, detection_spqr\.onnx missing"):
+        spqr.SpqrModel(tmp_path)
+
+
+def _balls(label: Path, width: int, height: int) -> list[tuple[float, float, float]]:
+    """Ball circles (cx, cy, r in pixels) of a YOLO label file (class 0 = ball)."""
+    out = []
+    for line in label.read_text().split("\n"):
+        parts = line.split()
+        if len(parts) == 5 and parts[0] == "0":
+            cx, cy, w, h = (float(v) for v in parts[1:])
+            out.append((cx * width, cy * height, (w * width + h * height) / 4))
+    return out
+
+
+@pytest.mark.skipif(not (SPQR_MODEL / spqr.FILES["features"]).is_file() or not REAL.is_dir(),
+                    reason="SPQR's published model or the RoboEireann frames are not in ../shared")
+def test_spqr_published_model_through_the_contract_tells_balls_from_background_on_real_frames():
+    model = spqr.SpqrModel(SPQR_MODEL)
+    rng = np.random.default_rng(0)
+    balls, background, truth = [], [], []
+    for label in sorted((REAL / "labels").glob("*.txt"))[:60]:
+        image = next((REAL / "images").glob(label.stem + ".*"), None)
+        frame = spqr.grey(cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB))
+        height, width = frame.shape
+        for cx, cy, r in _balls(label, width, height):
+            side = spqr.window_side(r)
+            balls.append(spqr.extract_patch(frame, (int(cx), int(cy)), side))
+            truth.append((cx, cy, r, int(cx), int(cy), side))
+            x, y = rng.integers(0, width), rng.integers(height // 2, height)  # the field, mostly
+            if (x - cx) ** 2 + (y - cy) ** 2 > (4 * r) ** 2:
+                background.append(spqr.extract_patch(frame, (int(x), int(y)), side))
+    prob, xyr = model(np.stack(balls + background)[:, None])
+    assert prob.shape == (len(balls) + len(background),) and xyr.shape == (len(prob), 3)
+    ball_prob, background_prob = prob[:len(balls)], prob[len(balls):]
+    assert np.median(ball_prob) > spqr.THRESHOLDS["accept"] > np.median(background_prob)
+    truth = np.array(truth)
+    circles = spqr.to_image(xyr[:len(balls)], truth[:, 3:5], truth[:, 5])
+    error = np.hypot(circles[:, 0] - truth[:, 0], circles[:, 1] - truth[:, 1]) / truth[:, 2]
+    assert np.median(error) < 0.5  # centres within half a radius: the outputs are read as the robot reads them
