@@ -2,7 +2,8 @@
 
     python benchmarks/real_frames.py [--data ../shared/data/spl-roboeireann] [--folds 5] [--seeds 0 1]
                                      [-S section.key=value ...] [--no-reference] [--no-detect]
-                                     [--candidates-only]
+                                     [--candidates-only] [--published DIR | --no-published]
+                                     [--published-only]
 
 Grouped k-fold over the labelled frames (grouped by sequence, the image name without its trailing
 number: no sequence is in both the training and the test frames of a fold). Per fold and seed,
@@ -18,7 +19,11 @@ in the same run:
   the same architecture with BatchNorm, its own patch sampler and loop: AdamW, one-cycle LR, 30
   epochs, 4 crops per labelled ball, 8 negatives per frame incl. robots' feet).
 
-Both are scored on the test frames' patches cut with one fixed protocol (``protocol_patches``:
+* **spqr published**: SPQR's deployed three-file model (``--published``, by default
+  ``../shared/models/spqr-2024``) as it is, no training: grey patches as their robot feeds them
+  (``pipeline.spqr.SpqrScorer``), once per fold.
+
+All are scored on the test frames' patches cut with one fixed protocol (``protocol_patches``:
 per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side; per frame
 four random crops away from balls and one at each labelled robot's feet): accuracy, ball F1,
 mean circle IoU, patch AP@0.5 and mAP@0.70:0.95 (``pipeline.metrics.summarize``); and full-frame
@@ -74,10 +79,12 @@ from pipeline.proposer import load_config as proposer_config  # noqa: E402
 from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
+from pipeline.spqr import SpqrModel, SpqrScorer  # noqa: E402
 from pipeline.training import FrameData, PatchData  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "spl-roboeireann"
+DEFAULT_PUBLISHED = ROOT.parent / "shared" / "models" / "spqr-2024"
 PATCH = 32
 # What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
 REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]")
@@ -449,8 +456,19 @@ def main(argv=None) -> int:
     parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
     parser.add_argument("--candidates-only", action="store_true",
                         help="the proposer and the candidates' coverage only (no patch models)")
+    parser.add_argument("--published", type=Path, default=DEFAULT_PUBLISHED,
+                        help="a model in SPQR's three-file layout, scored as it is beside the recipes")
+    parser.add_argument("--no-published", action="store_true", help="leave the published model out")
+    parser.add_argument("--published-only", action="store_true",
+                        help="score the published model only (no training but the fold's proposer for detect)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args(argv)
+    published = None
+    if not args.no_published and (args.published / "feature_extractor_spqr.onnx").is_file():
+        published = SpqrScorer(SpqrModel(args.published))
+    elif args.published_only:
+        print(f"{args.published}: no model in SPQR's three-file layout", file=sys.stderr)
+        return 2
     if not (args.data / "images").is_dir() or not (args.data / "labels").is_dir():
         print(f"{args.data}: needs images/ and labels/ (the RoboEireann set lies in ../shared/data)", file=sys.stderr)
         return 2
@@ -506,6 +524,17 @@ def main(argv=None) -> int:
                                 hard_negatives, generator or ClassicalProposals(detect_config.classical_scales,
                                                                                 detect_config.max_candidates,
                                                                                 ball_share))
+            if published is not None:
+                result, detections = score(published, frames, labels, test_ids, patches, detect_config, ball_share,
+                                           not args.no_detect, generator, prelabel_threshold)
+                if detections is not None:
+                    pooled.setdefault(("spqr published", 0), []).append((test_ids, detections))
+                rows.append({"recipe": "spqr published", "fold": k, "seed": 0, **result})
+                cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
+                print(f"fold {k} spqr published (as it is): {cells}  [{len(patches[1])} test patches, "
+                      f"{int(patches[1].sum())} balls]", flush=True)
+            if args.published_only:
+                continue
             pretext_dir = Path(tmp) / f"fold{k}-pretext"
             pretext_dir.mkdir()
             for init in args.inits:

@@ -110,3 +110,23 @@ class SpqrModel:
     def _run(self, part: str, data: np.ndarray) -> np.ndarray:
         session = self.sessions[part]
         return session.run(None, {session.get_inputs()[0].name: data})[0]
+
+
+class SpqrScorer:
+    """A :class:`SpqrModel` behind the pipeline's scorer call (``pipeline.inference``: uint8 RGB
+    patches [N, S, S, 3] -> ball probability [N], x y r as fractions of the side [N, 3]), so that
+    ``detect``, the benchmarks and the pre-labeller run it as they run our model: grey from RGB,
+    float 0..255, circles from patch pixels to fractions."""
+
+    patch_size = PATCH
+
+    def __init__(self, model: SpqrModel):
+        self.model = model
+
+    def __call__(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        patches = np.asarray(patches)
+        if patches.ndim != 4 or patches.shape[1:3] != (PATCH, PATCH):
+            raise ValueError(f"SPQR's layout takes {PATCH} x {PATCH} patches, got {patches.shape}")
+        grey_patches = np.stack([grey(p) for p in patches]) if patches.shape[-1] == 3 else patches[..., 0]
+        prob, xyr = self.model(grey_patches[:, None].astype(np.float32))
+        return prob.astype(np.float32), (xyr / PATCH).astype(np.float32)

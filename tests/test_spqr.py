@@ -100,3 +100,20 @@ def test_spqr_published_model_through_the_contract_tells_balls_from_background_o
     circles = spqr.to_image(xyr[:len(balls)], truth[:, 3:5], truth[:, 5])
     error = np.hypot(circles[:, 0] - truth[:, 0], circles[:, 1] - truth[:, 1]) / truth[:, 2]
     assert np.median(error) < 0.5  # centres within half a radius: the outputs are read as the robot reads them
+
+
+
+def test_grey_is_the_bt601_luma_rounded():
+    rgb = np.array([[[200, 0, 0], [0, 200, 0], [0, 0, 200], [10, 20, 30]]], np.uint8)
+    np.testing.assert_array_equal(spqr.grey(rgb), [[round(0.299 * 200), round(0.587 * 200), round(0.114 * 200),
+                                                    round(0.299 * 10 + 0.587 * 20 + 0.114 * 30)]])
+
+
+@pytest.mark.skipif(not (SPQR_MODEL / spqr.FILES["features"]).is_file(), reason="SPQR's model is not in ../shared")
+def test_the_scorer_feeds_the_model_grey_float_patches_and_returns_fractions_of_the_side():
+    rgb = np.random.default_rng(0).integers(0, 256, (5, 32, 32, 3), dtype=np.uint8)
+    model = spqr.SpqrModel(SPQR_MODEL)
+    prob, xyr = spqr.SpqrScorer(model)(rgb)
+    want_prob, want_xyr = model(np.stack([spqr.grey(p) for p in rgb])[:, None].astype(np.float32))
+    np.testing.assert_array_equal(prob, want_prob)
+    np.testing.assert_allclose(xyr, want_xyr / 32, rtol=1e-6)
