@@ -202,3 +202,76 @@ class KerasGraph:
                     inner = layer_group.create_group(name)
                     for w, value in entries:
                         inner.create_dataset(f"{w}:0", data=value)
+
+
+def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", clip_logits: float = 80.0,
+              ) -> tuple[KerasGraph, list[Tensor]]:
+    """One Keras model of a chain of ONNX graphs: ``trunk`` (image in, features out) feeding each
+    of ``heads`` (features in, one output each), such as SPQR's three files. Reads the operators
+    such models are made of (Conv, Relu, MaxPool, Add, Reshape to flat, Gemm, Sigmoid) and
+    refuses any other; a Sigmoid's input is clipped to +-``clip_logits`` first (see
+    :meth:`KerasGraph.activation`). Returns the graph and its outputs, in the order of ``heads``."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = KerasGraph(name)
+
+    def convert(path: Path, feed: Tensor | None) -> Tensor:
+        model = onnx.load(str(path))
+        weights = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+        consts = {}
+        inputs = [i for i in model.graph.input if i.name not in weights]
+        if len(inputs) != 1 or len(model.graph.output) != 1:
+            raise ValueError(f"{path}: a graph of one input and one output is needed")
+        source = inputs[0]
+        if feed is None:
+            dims = [d.dim_value for d in source.type.tensor_type.shape.dim][1:]  # NCHW without N
+            feed = graph.input((dims[1], dims[2], dims[0]) if len(dims) == 3 else tuple(dims))
+        local = {source.name: feed}
+        for node in model.graph.node:
+            attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+            args = [local[i] for i in node.input if i in local]
+            if node.op_type == "Constant":
+                consts[node.output[0]] = numpy_helper.to_array(attrs["value"])
+                continue
+            if node.op_type == "Conv":
+                w = weights[node.input[1]]
+                b = weights[node.input[2]] if len(node.input) > 2 else None
+                if attrs.get("dilations", [1, 1]) != [1, 1] or len(set(attrs.get("pads", [0] * 4))) != 1:
+                    raise ValueError(f"{path}: {node.name}: dilated or unevenly padded convolutions are not supported")
+                stride, pad = attrs.get("strides", [1, 1])[0], attrs.get("pads", [0])[0]
+                if attrs.get("group", 1) == 1:
+                    out = graph.conv2d(args[0], w, b, stride=stride, padding=pad)
+                elif attrs["group"] == w.shape[0] == args[0].shape[-1] and b is None:
+                    out = graph.depthwise_conv2d(args[0], w, stride=stride, padding=pad)
+                else:
+                    raise ValueError(f"{path}: {node.name}: grouped convolutions other than bias-free depthwise")
+            elif node.op_type == "Relu":
+                out = graph.relu(args[0])
+            elif node.op_type == "MaxPool":
+                size = attrs["kernel_shape"][0]
+                if attrs["kernel_shape"] != [size, size] or attrs.get("strides") != [size, size] or any(
+                        attrs.get("pads", [0])):
+                    raise ValueError(f"{path}: {node.name}: only non-overlapping unpadded max pools are supported")
+                out = graph.max_pool(args[0], size)
+            elif node.op_type == "Add":
+                out = graph.add(args[0], args[1])
+            elif node.op_type in ("Reshape", "Flatten"):
+                shape = consts.get(node.input[1], weights.get(node.input[1])) if node.op_type == "Reshape" else None
+                if shape is not None and len(shape) != 2:
+                    raise ValueError(f"{path}: {node.name}: only a reshape to [N, features] is supported")
+                out = graph.flatten(args[0])
+            elif node.op_type == "Gemm":
+                if attrs.get("transB", 0) != 1 or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0:
+                    raise ValueError(f"{path}: {node.name}: only Gemm with transB=1, alpha = beta = 1 is supported")
+                out = graph.dense(args[0], weights[node.input[1]], weights.get(node.input[2]) if len(node.input) > 2
+                                  else None)
+            elif node.op_type == "Sigmoid":
+                out = graph.activation(graph.clip(args[0], -clip_logits, clip_logits), "sigmoid")
+            else:
+                raise ValueError(f"{path}: operator {node.op_type} ({node.name}) has no CompiledNN layer here")
+            local[node.output[0]] = out
+        return local[model.graph.output[0].name]
+
+    features = convert(Path(trunk), None)
+    return graph, [convert(Path(head), features) for head in heads]

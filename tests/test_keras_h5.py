@@ -146,3 +146,66 @@ def test_compiled_nn_sigmoid_breaks_beyond_88_and_clipped_logits_fix_it(tmp_path
         outputs[clipped] = compiled_nn.run(exe, tmp_path / f"{clipped}.h5", logits.reshape(-1, 1, 1, 1), tmp_path)[:, 0]
     assert outputs[False][logits == -100] > 0.5 and outputs[False][logits == 100] < 0.5  # the quirk
     np.testing.assert_allclose(outputs[True], expected, rtol=0, atol=1e-2)
+
+
+SPQR_MODEL = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "spl-roboeireann"
+
+
+def real_grey_patches(n: int = 1000) -> np.ndarray:
+    """``n`` grey patches [N, 32, 32] of the RoboEireann frames, cut as SPQR's robot cuts them: half
+    at labelled balls (the spot moved up to a radius), half at random places of the same size."""
+    import cv2
+
+    from pipeline import spqr
+
+    rng = np.random.default_rng(0)
+    out = []
+    labels = sorted((REAL / "labels").glob("*.txt"))
+    while len(out) < n:
+        label = labels[int(rng.integers(len(labels)))]
+        rows = [line.split() for line in label.read_text().split("\n") if line.startswith("0 ")]
+        if not rows:
+            continue
+        image = next((REAL / "images").glob(label.stem + ".*"))
+        frame = spqr.grey(cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB))
+        height, width = frame.shape
+        cx, cy, w, h = (float(v) for v in rows[int(rng.integers(len(rows)))][1:])
+        r = (w * width + h * height) / 4
+        side = spqr.window_side(r)
+        spot = (int(cx * width + rng.uniform(-r, r)), int(cy * height + rng.uniform(-r, r)))
+        out.append(spqr.extract_patch(frame, spot, side))
+        out.append(spqr.extract_patch(frame, (int(rng.integers(width)), int(rng.integers(height))), side))
+    return np.stack(out[:n])
+
+
+@pytest.mark.skipif(not (SPQR_MODEL / "feature_extractor_spqr.onnx").is_file() or not REAL.is_dir(),
+                    reason="SPQR's published model or the RoboEireann frames are not in ../shared")
+def test_spqr_published_files_in_compiled_nn_match_onnx_runtime_on_real_patches(tmp_path):
+    from pipeline import spqr
+    from pipeline.keras_h5 import from_onnx
+
+    exe = compiled_nn.runner()
+    files = [SPQR_MODEL / spqr.FILES[part] for part in ("features", "classifier", "detector")]
+    graph, outputs = from_onnx(files[0], files[1:], "spqr")
+    graph.write(tmp_path / "spqr.h5", outputs)
+    patches = real_grey_patches()
+    got = compiled_nn.run(exe, tmp_path / "spqr.h5", patches[..., None], tmp_path)
+    prob, xyr = spqr.SpqrModel(SPQR_MODEL)(patches[:, None])
+    assert (prob > 0.5).sum() > 100 and (prob < 0.5).sum() > 100  # balls and background both
+    np.testing.assert_allclose(got[:, 1:], xyr, rtol=0, atol=1e-4 * spqr.PATCH)  # x, y, r: 1e-4 of the side
+    np.testing.assert_allclose(got[:, 0], prob, rtol=0, atol=1e-2)  # CompiledNN's approximate sigmoid
+
+
+def test_an_onnx_operator_without_a_compiled_nn_layer_is_refused_by_name(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    node = helper.make_node("Tanh", ["x"], ["y"], name="squash")
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 8])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8])])
+    onnx.save(helper.make_model(graph), tmp_path / "t.onnx")
+    from pipeline.keras_h5 import from_onnx
+
+    with pytest.raises(ValueError, match=r"t\.onnx: operator Tanh \(squash\)"):
+        from_onnx(tmp_path / "t.onnx", [])
