@@ -26,7 +26,7 @@ prelabel:
   batch_size: 16
   labels_path: ""        # backend labels: folder of YOLO txt files or a COCO JSON file
   yolo_names: [ball, robot, goalpost, goalspot]   # class ids of YOLO txt files without a names file
-  weights: models/yolov8s-worldv2.pt   # backend yolo_world: a local checkpoint (nothing is downloaded)
+  weights: models/yolov8s-worldv2.pt   # yolo_world: a local checkpoint (nothing is downloaded); detector: .onnx, checkpoint, or a folder of SPQR's three files
   prompts: {ball: [soccer ball], robot: [robot]}
   clip_weights: ""       # local CLIP ViT-B-32.pt to set the prompts; empty: the checkpoint's own vocabulary
   device: auto           # auto = CUDA when present, else CPU

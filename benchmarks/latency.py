@@ -1,6 +1,7 @@
 """Latency of the deployed ball detector, one CPU thread, one process.
 
     python benchmarks/latency.py [--model models/ball_detector.onnx | --checkpoint CKPT] [--frames 24]
+                                 [--spqr ../shared/models/spqr-2024]
 
 Per-patch latency of the exported ONNX model in ONNX Runtime (intra_op = inter_op = 1 thread,
 graph optimisation ORT_ENABLE_ALL, and ORT_ENABLE_BASIC for comparison) at batch 1 and 16 (the
@@ -14,6 +15,12 @@ re-centring, NMS). Targets: under 0.2 ms per patch at batch 16, and the whole de
 The learned generator runs the proposer of ``--proposer`` (default ``models/proposer.pt`` where
 a ``dvc repro`` made it, else a randomly initialised one: the same network and cost; its random
 peaks only change how many detections are re-centred).
+
+A model in SPQR's three-file layout (``--spqr``, by default their published files where
+``../shared`` has them) is timed per patch as the robots run it: in ONNX Runtime (the three
+sessions chained, as ``BallPerceptorOnnx``) at batch 1 and 16, and in B-Human's CompiledNN (one
+Keras file of the three, ``pipeline.keras_h5.from_onnx``; CompiledNN runs a patch at a time),
+built from ``../shared/vendor/CompiledNN`` as the tests build it.
 
 Without --model / --checkpoint the model is exported on the fly from a randomly initialised
 detector (same graph, same cost: latency does not depend on the weights). Each figure is the
@@ -44,8 +51,14 @@ from pipeline.export import load_detector, onnx_bytes  # noqa: E402
 from pipeline.models import BallDetector, BallProposer, ModelConfig, load_proposer  # noqa: E402
 from pipeline.proposals import DetectConfig, LearnedProposals, make_generator  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
+from pipeline.spqr import FILES as SPQR_FILES  # noqa: E402
+from pipeline.spqr import SpqrModel  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "engines"))
+import compiled_nn  # noqa: E402
 
 TARGET_MS = 0.2
+SPQR_PUBLISHED = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
 
 
 def best_per_call(run, calls: int, repeat: int) -> float:
@@ -79,12 +92,41 @@ def frames_640(n: int) -> list[np.ndarray]:
     return out[:n]
 
 
+def spqr_latency(folder: Path, repeat: int, tmp: str) -> None:
+    """Per-patch time of a model in SPQR's layout: ONNX Runtime at batch 1 and 16, CompiledNN."""
+    from pipeline.keras_h5 import from_onnx
+
+    model = SpqrModel(folder, threads=1)
+    rng = np.random.default_rng(0)
+    rows = []
+    for batch in (1, 16):
+        x = rng.uniform(0, 255, (batch, 1, 32, 32)).astype(np.float32)
+        rows.append(("onnxruntime, 3 files chained", batch,
+                     best_per_call(lambda x=x: model(x), 2000 if batch == 1 else 300, repeat)))
+    try:
+        exe = compiled_nn.build()
+        graph, outputs = from_onnx(folder / SPQR_FILES["features"],
+                                   [folder / SPQR_FILES[p] for p in ("classifier", "detector")])
+        graph.write(Path(tmp) / "spqr.h5", outputs)
+        x = rng.uniform(0, 255, (2000, 32, 32, 1)).astype(np.float32)
+        _, us = compiled_nn.run(exe, Path(tmp) / "spqr.h5", x, Path(tmp), repeats=repeat)
+        rows.append(("compiled_nn (1 patch a call)", 1, us * 1e-6))
+    except compiled_nn.Unavailable as exc:
+        print(f"(CompiledNN not measured: {exc})")
+    print(f"\n{folder.name}: SPQR's three-file layout, 1 thread; best of {repeat}")
+    print(f"{'backend':<34} {'batch':>5} {'ms/batch':>9} {'ms/patch':>9}")
+    for name, batch, t in rows:
+        print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", help="exported ONNX model (default: export one now)")
     parser.add_argument("--checkpoint", help="detector checkpoint for the PyTorch side (and the export)")
     parser.add_argument("--frames", type=int, default=24, help="640x480 frames for the detect figures")
     parser.add_argument("--repeat", type=int, default=5, help="timed loops per figure; the fastest counts")
+    parser.add_argument("--spqr", type=Path, default=SPQR_PUBLISHED,
+                        help="a model in SPQR's three-file layout to time in ONNX Runtime and CompiledNN")
     parser.add_argument("--proposer", default="models/proposer.pt",
                         help="proposer checkpoint of the learned candidates (default: %(default)s where it exists)")
     args = parser.parse_args()
@@ -135,6 +177,11 @@ def main() -> None:
         if batch == 16 and name == "onnxruntime ORT_ENABLE_ALL":
             mark = "  (target < 0.2: " + ("met)" if t * 1e3 / batch < TARGET_MS else "MISSED)")
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}{mark}")
+
+    if (args.spqr / SPQR_FILES["features"]).is_file():
+        spqr_latency(args.spqr, args.repeat, tmp.name)
+    else:
+        print(f"\n(no model in SPQR's layout at {args.spqr}: its latency is not measured)")
 
     images = frames_640(args.frames)
     metas = [{"frame_id": f"f{i}", "source": "bench", "camera": "upper"} for i in range(len(images))]

@@ -80,10 +80,16 @@ def ort_session(model: str | Path | bytes, threads: int = 0):
 
 
 def load_scorer(model: str | Path):
-    """A ``.onnx`` file -> :class:`OnnxScorer`; anything else is read as a pipeline checkpoint."""
+    """A ``.onnx`` file -> :class:`OnnxScorer`; a folder -> a model in SPQR's three-file layout
+    (``pipeline.spqr``: their published one, say); any other file is read as a pipeline checkpoint."""
     model = Path(model)
+    if model.is_dir():
+        from pipeline.spqr import SpqrModel, SpqrScorer
+
+        return SpqrScorer(SpqrModel(model))
     if not model.is_file():
-        raise InputError(model, "no such model file (a checkpoint .pt or an exported .onnx)")
+        raise InputError(model, "no such model (a checkpoint .pt, an exported .onnx, or a folder of a model in "
+                                "SPQR's three-file layout)")
     if model.suffix == ".onnx":
         return OnnxScorer(model)
     from pipeline.models import BallDetector, ModelConfig, load_checkpoint, load_into_detector

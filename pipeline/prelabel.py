@@ -36,7 +36,7 @@ class PrelabelConfig:
     batch_size: int = setting(16, ge=1)
     labels_path: str = ""  # backend "labels": a folder of YOLO txt files or a COCO JSON file
     yolo_names: list[str] = field(default_factory=lambda: ["ball", "robot", "goalpost", "goalspot"])
-    weights: str = "models/yolov8s-worldv2.pt"  # yolo_world: local checkpoint; detector: .onnx or detector checkpoint
+    weights: str = "models/yolov8s-worldv2.pt"  # yolo_world: local checkpoint; detector: .onnx, checkpoint or SPQR folder
     prompts: dict[str, list[str]] = field(default_factory=lambda: {"ball": ["soccer ball"], "robot": ["robot"]})
     clip_weights: str = ""  # local CLIP ViT-B/32 file; empty: the checkpoint's own vocabulary
     device: str = "auto"  # auto = CUDA when present, else CPU

@@ -117,3 +117,52 @@ def test_the_scorer_feeds_the_model_grey_float_patches_and_returns_fractions_of_
     want_prob, want_xyr = model(np.stack([spqr.grey(p) for p in rgb])[:, None].astype(np.float32))
     np.testing.assert_array_equal(prob, want_prob)
     np.testing.assert_allclose(xyr, want_xyr / 32, rtol=1e-6)
+
+
+@pytest.mark.skipif(not (SPQR_MODEL / spqr.FILES["features"]).is_file() or not REAL.is_dir(),
+                    reason="SPQR's published model or the RoboEireann frames are not in ../shared")
+def test_spqr_published_folder_is_a_prelabel_backend_that_needs_no_labels(tmp_path, monkeypatch):
+    """`prelabel --backend detector --weights <folder of SPQR's three files>` over real frames: the
+    balls found are the labelled ones, and the rows name the folder and its files' hash."""
+    import shutil
+
+    from pipeline import schema, store
+    from pipeline.cli import main
+    from pipeline.extract import extract
+    from pipeline.frames import ExtractConfig
+    from pipeline.labelers.base import file_hash
+
+    folder, truth = tmp_path / "shots", {}
+    folder.mkdir()
+    for label in sorted((REAL / "labels").glob("*.txt"))[::25]:
+        image = next((REAL / "images").glob(label.stem + ".*"))
+        height, width = cv2.imread(str(image)).shape[:2]
+        if _balls(label, width, height):
+            shutil.copy(image, folder / image.name)
+            truth[image.stem] = _balls(label, width, height)
+    extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "params.yaml").write_text("detect: {proposals: classical}\nprelabel: {score_threshold: 0.6}\n")
+    assert main(["--quiet", "prelabel", "--frames", "frames", "--out", "pseudo.parquet", "--backend", "detector",
+                 "--weights", str(SPQR_MODEL)]) == 0
+    labels = store.read_table(tmp_path / "pseudo.parquet", schema.LABELS)
+    assert set(labels["backend"]) == {"detector"}
+    assert labels["backend_version"].str.startswith(f"spqr-2024 {file_hash(SPQR_MODEL)}").all()
+    hits = 0
+    for stem, balls in truth.items():
+        mine = labels[labels["frame_id"].str.endswith(stem)]
+        hits += any(np.hypot(mine["cx"] - cx, mine["cy"] - cy).min() < r for cx, cy, r in balls) if len(mine) else 0
+    assert hits >= 0.6 * len(truth) and len(truth) >= 5
+
+
+def test_a_model_folder_hash_follows_its_files_content_and_names(tmp_path):
+    from pipeline.labelers.base import file_hash
+
+    (tmp_path / "a.onnx").write_bytes(b"one")
+    (tmp_path / "b.onnx").write_bytes(b"two")
+    before = file_hash(tmp_path)
+    (tmp_path / "b.onnx").write_bytes(b"twO")
+    changed = file_hash(tmp_path)
+    (tmp_path / "b.onnx").rename(tmp_path / "c.onnx")
+    assert len({before, changed, file_hash(tmp_path)}) == 3
+    assert file_hash(tmp_path / "a.onnx") != file_hash(tmp_path)

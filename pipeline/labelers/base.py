@@ -56,11 +56,15 @@ def ball_circle(x1: float, y1: float, x2: float, y2: float, width: int, height: 
 
 
 def file_hash(path: Path) -> str:
-    """The first 12 hex digits of a weights file's SHA-256: the labeller version a table records."""
+    """The first 12 hex digits of a weights file's SHA-256 (of a model folder's files, by name):
+    the labeller version a table records."""
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
+    for part in sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]:
+        if path.is_dir():
+            digest.update(part.name.encode())
+        with open(part, "rb") as f:
+            for chunk in iter(lambda f=f: f.read(1 << 20), b""):
+                digest.update(chunk)
     return digest.hexdigest()[:12]
 
 

@@ -22,16 +22,18 @@ from pipeline.proposals import DetectConfig, make_generator
 
 
 class DetectorLabeller:
-    """``weights``: the exported ``.onnx`` model or a detector checkpoint; ``config``: the
+    """``weights``: the exported ``.onnx`` model, a detector checkpoint, or a folder of a model in
+    SPQR's three-file layout (their published one needs no labels of the team's); ``config``: the
     ``detect`` section (candidates, NMS, re-centring); ``ball_share``: ``patches.ball_share``."""
 
     name = "detector"
 
     def __init__(self, weights: str | Path, config: DetectConfig, ball_share: float):
         weights = Path(weights)
-        if not weights.is_file():
+        if not weights.exists():
             raise InputError(weights, "no detector for prelabel.backend detector: give the exported model "
-                                      "(models/ball_detector.onnx) or a checkpoint as prelabel.weights / --weights")
+                                      "(models/ball_detector.onnx), a checkpoint or a folder of SPQR's three ONNX "
+                                      "files as prelabel.weights / --weights")
         self.scorer = load_scorer(weights)
         self.generator = make_generator(config, ball_share)
         self.config = config

@@ -1,11 +1,14 @@
 // Runs a Keras .h5 model in B-Human's CompiledNN, sample by sample, as a robot does.
-//   compiled_nn_runner MODEL.h5 IN.f32 OUT.f32
+//   compiled_nn_runner MODEL.h5 IN.f32 OUT.f32 [REPEATS]
 // IN: float32 samples back to back, each the size of input 0 (channels_last). OUT: for each sample,
-// every output tensor's floats in the model's output order. Prints the input and output sizes.
+// every output tensor's floats in the model's output order. Prints the input and output sizes and,
+// with REPEATS, the best of REPEATS timed passes over all samples in microseconds per sample.
 #include <CompiledNN/CompiledNN.h>
 #include <CompiledNN/Model.h>
 
 #include <algorithm>
+#include <chrono>
+#include <cstdlib>
 #include <fstream>
 #include <iostream>
 #include <iterator>
@@ -13,9 +16,9 @@
 
 int main(int argc, char** argv)
 {
-  if(argc != 4)
+  if(argc != 4 && argc != 5)
   {
-    std::cerr << "usage: " << argv[0] << " MODEL.h5 IN.f32 OUT.f32\n";
+    std::cerr << "usage: " << argv[0] << " MODEL.h5 IN.f32 OUT.f32 [REPEATS]\n";
     return 2;
   }
   NeuralNetwork::Model model;
@@ -51,5 +54,21 @@ int main(int argc, char** argv)
   for(std::size_t o = 0; o < nn.numOfOutputs(); ++o)
     std::cout << " " << nn.output(o).size();
   std::cout << "\n";
+  if(argc == 5 && count > 0)
+  {
+    double best = 1e300;
+    for(int repeat = std::atoi(argv[4]); repeat > 0; --repeat)
+    {
+      const auto start = std::chrono::steady_clock::now();
+      for(std::size_t i = 0; i < count; ++i)
+      {
+        std::copy_n(samples + i * inputSize, inputSize, nn.input(0).data());
+        nn.apply();
+      }
+      const std::chrono::duration<double, std::micro> took = std::chrono::steady_clock::now() - start;
+      best = std::min(best, took.count() / static_cast<double>(count));
+    }
+    std::cout << "us_per_sample " << best << "\n";
+  }
   return out ? 0 : 1;
 }
