@@ -27,6 +27,7 @@ stages:
       - pipeline/proposals.py
       - pipeline/proposer.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/study.py
       - pipeline/training.py
@@ -103,6 +104,7 @@ stages:
       - pipeline/prelabel.py
       - pipeline/proposals.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/windows.py
     params:
@@ -395,6 +397,7 @@ stages:
       - pipeline/pretext
       - pipeline/proposals.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/study.py
       - pipeline/training.py
@@ -482,6 +485,7 @@ stages:
       - pipeline/proposals.py
       - pipeline/proposer.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/training.py
       - pipeline/windows.py
@@ -535,6 +539,7 @@ stages:
       - pipeline/patchset.py
       - pipeline/proposals.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/windows.py
     params:
@@ -574,6 +579,7 @@ stages:
       - pipeline/patchset.py
       - pipeline/proposals.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/windows.py
     params:
@@ -611,6 +617,7 @@ stages:
       - pipeline/numerics.py
       - pipeline/proposals.py
       - pipeline/schema.py
+      - pipeline/spqr.py
       - pipeline/store.py
       - pipeline/windows.py
     params:

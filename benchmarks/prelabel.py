@@ -2,11 +2,13 @@
 the labeller's ball precision / recall / F1 on the real RoboEireann frames.
 
     python benchmarks/prelabel.py [--frames 120] [--real ../shared/data/spl-roboeireann]
+                                  [--published ../shared/models/spqr-2024]
 
 Targets: the classical labeller at least 30 frames/s per core; patch cutting at least 10x the
 labeller's frame rate, so it is never the slow stage; on real frames ball F1 >= 0.65 at box IoU
 0.5 (issue 16). The real-frames rows compare the default settings with versions 3's and 2's,
-measured in the same run (skipped, saying why, where the frames are absent).
+measured in the same run (skipped, saying why, where the frames are absent), and ``prelabel.backend
+detector`` with a published model that needs no labels (``--published``: SPQR's, where present).
 
 Both figures are compute only, on frames already in memory: neither includes the frames store's
 PNG decode, which both stages pay once per frame in the pipeline; it is timed on its own (and a
@@ -75,13 +77,15 @@ VERSION_2 = {**VERSION_3, "max_ball_radius": 70.0, "score_threshold": 0.6, "ball
              "field_dark_ratio": 0.45, "field_bright_ratio": math.inf}
 
 
-def real_quality(labeller: ClassicalLabeller, frames: dict[str, np.ndarray], labels: pd.DataFrame
+def real_quality(labeller, frames: dict[str, np.ndarray], labels: pd.DataFrame, threshold: float = 0.0
                  ) -> tuple[float, float, float, float]:
-    """(frames/s, ball precision, recall, F1) at box IoU 0.5 against the labelled ball boxes."""
+    """(frames/s, ball precision, recall, F1) at box IoU 0.5 against the labelled ball boxes, of a
+    prelabel backend's balls scoring at least ``threshold``."""
     balls = labels[labels["cls"] == "ball"]
     truth = {f: g[["x1", "y1", "x2", "y2"]].to_numpy(float) for f, g in balls.groupby("frame_id")}
     started = time.perf_counter()
-    found = {f: [d for d in labeller.detect(rgb) if d.cls == "ball"] for f, rgb in frames.items()}
+    found = {f: [d for d in labeller.label([({"frame_id": f}, rgb)])[0] if d.cls == "ball" and d.score >= threshold]
+             for f, rgb in frames.items()}
     seconds = time.perf_counter() - started
     tp = fp = fn = 0
     for f, dets in found.items():
@@ -91,7 +95,7 @@ def real_quality(labeller: ClassicalLabeller, frames: dict[str, np.ndarray], lab
     return (len(frames) / seconds, tp / max(1, tp + fp), tp / max(1, tp + fn), 2 * tp / max(1, 2 * tp + fp + fn))
 
 
-def report_real(data: Path) -> None:
+def report_real(data: Path, published: Path) -> None:
     if not (data / "images").is_dir():
         print(f"real frames: skipped, no {data}/images (the RoboEireann set of ../shared)")
         return
@@ -109,6 +113,20 @@ def report_real(data: Path) -> None:
                          ("version 2", ClassicalConfig(**VERSION_2))):
         fps, precision, recall, f1 = real_quality(ClassicalLabeller(config), frames, labels)
         print(f"| {name} | {fps:.1f} | {precision:.3f} | {recall:.3f} | {f1:.3f} |")
+    if (published / "feature_extractor_spqr.onnx").is_file():
+        # No labels of the team's: SPQR's published model on the classical candidates, kept at the
+        # pre-label threshold as stage prelabel keeps them.
+        from pipeline.labelers.detector import DetectorLabeller
+        from pipeline.params import stage_config
+        from pipeline.proposals import DetectConfig
+
+        params = Path(__file__).resolve().parents[1] / "params.yaml"
+        threshold = stage_config(PrelabelConfig, params, "prelabel").score_threshold
+        detect = stage_config(DetectConfig, params, "detect", {"proposals": "classical"})
+        labeller = DetectorLabeller(published, detect, stage_config(PatchesConfig, params, "patches").ball_share)
+        fps, precision, recall, f1 = real_quality(labeller, frames, labels, threshold)
+        print(f"| detector: {published.name}, classical candidates, score >= {threshold} | {fps:.1f} | "
+              f"{precision:.3f} | {recall:.3f} | {f1:.3f} |")
 
 
 def main() -> None:
@@ -117,6 +135,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3, help="passes per figure; the fastest counts")
     parser.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
                         / "spl-roboeireann", help="real frames with YOLO labels (images/, labels/)")
+    parser.add_argument("--published", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "models"
+                        / "spqr-2024", help="a model in SPQR's three-file layout, as prelabel.backend detector")
     args = parser.parse_args()
     cv2.setNumThreads(1)  # per-core figures
     images = frames(args.frames)
@@ -139,7 +159,7 @@ def main() -> None:
           f"= {patch_fps / label_fps:4.1f}x the labeller (target >= 10x)")
     print(f"(both exclude decoding; PNG decode of a stored frame: {decode_fps:6.1f} frames/s; with it in both "
           f"stages, patches = {(label_s + decode_s) / (patch_s + decode_s):4.1f}x prelabel)")
-    report_real(args.real)
+    report_real(args.real, args.published)
 
 
 if __name__ == "__main__":

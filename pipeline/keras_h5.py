@@ -257,9 +257,9 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
             elif node.op_type == "Add":
                 out = graph.add(args[0], args[1])
             elif node.op_type in ("Reshape", "Flatten"):
-                shape = consts.get(node.input[1], weights.get(node.input[1])) if node.op_type == "Reshape" else None
-                if shape is not None and len(shape) != 2:
-                    raise ValueError(f"{path}: {node.name}: only a reshape to [N, features] is supported")
+                shape = consts.get(node.input[1], weights.get(node.input[1])) if node.op_type == "Reshape" else [-1, -1]
+                if shape is None or len(shape) != 2 or attrs.get("axis", 1) != 1:
+                    raise ValueError(f"{path}: {node.name}: only a flattening to [N, features] is supported")
                 out = graph.flatten(args[0])
             elif node.op_type == "Gemm":
                 if attrs.get("transB", 0) != 1 or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0:
