@@ -33,6 +33,9 @@ mAP@0.70:0.95 (``pipeline.frame_eval.frame_ap``), and the ball F1 of its detecti
 (``prelabel.backend: detector``). Prints each fold and the mean and spread (sd over
 fold x seed runs).
 
+Everything trains with the numeric paths pinned as every ``python -m pipeline`` command pins them
+(``pipeline.numerics``), so the figures are the same on any x86-64 CPU with AVX2.
+
 Per fold the proposer is trained as stage ``proposer`` trains it, on the fold's training frames
 (its train / val frames those of the patches), and both candidate generators are scored on the
 test frames: coverage (a window holds the ball's centre at a trained scale,
@@ -53,6 +56,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline import numerics  # noqa: E402
+
+numerics.pin()  # before torch starts: trained as `python -m pipeline` trains, the same on any x86-64 CPU
 
 import cv2  # noqa: E402
 import pandas as pd  # noqa: E402

@@ -407,7 +407,7 @@ def test_split_frame_ids(tmp_path):
 
 
 def test_bad_input_names_the_file(tmp_path):
-    with pytest.raises(InputError, match=r"missing\.pt: no such model file"):
+    with pytest.raises(InputError, match=r"missing\.pt: no such model \(a checkpoint"):
         load_scorer(tmp_path / "missing.pt")
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"junk")
