@@ -531,15 +531,20 @@ def main(argv=None) -> int:
                                 hard_negatives, generator or ClassicalProposals(detect_config.classical_scales,
                                                                                 detect_config.max_candidates,
                                                                                 ball_share))
-            if published is not None:
-                result, detections = score(published, frames, labels, test_ids, patches, detect_config, ball_share,
+            def record(name: str, seed: int, scorer, label: str, k=k, test_ids=test_ids, patches=patches,
+                       generator=generator) -> None:
+                """Score ``scorer`` on the fold's test patches and frames; keep and print its row."""
+                result, detections = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
                                            not args.no_detect, generator, prelabel_threshold)
                 if detections is not None:
-                    pooled.setdefault(("spqr published", 0), []).append((test_ids, detections))
-                rows.append({"recipe": "spqr published", "fold": k, "seed": 0, **result})
+                    pooled.setdefault((name, seed), []).append((test_ids, detections))
+                rows.append({"recipe": name, "fold": k, "seed": seed, **result})
                 cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
-                print(f"fold {k} spqr published (as it is): {cells}  [{len(patches[1])} test patches, "
-                      f"{int(patches[1].sum())} balls]", flush=True)
+                print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]",
+                      flush=True)
+
+            if published is not None:
+                record("spqr published", 0, published, "spqr published (as it is)")
             if args.published_only:
                 continue
             pretext_dir = Path(tmp) / f"fold{k}-pretext"
@@ -561,14 +566,8 @@ def main(argv=None) -> int:
                     model, balls, n = train()
                     seconds = time.perf_counter() - t0
                     scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
-                    result, detections = score(scorer, frames, labels, test_ids, patches, detect_config,
-                                               ball_share, not args.no_detect, generator, prelabel_threshold)
-                    if detections is not None:
-                        pooled.setdefault((name, seed), []).append((test_ids, detections))
-                    rows.append({"recipe": name, "fold": k, "seed": seed, **result})
-                    cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
-                    print(f"fold {k} seed {seed} {name:9s} ({n} train patches, {balls} balls, {seconds:.0f} s): "
-                          f"{cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]", flush=True)
+                    record(name, seed, scorer, f"seed {seed} {name:9s} ({n} train patches, {balls} balls, "
+                                               f"{seconds:.0f} s)")
         print()
         if coverage_rows:
             print("Candidates on the test folds (a ball covered: a window holds its centre at a trained scale, "
