@@ -109,7 +109,7 @@ def spqr_latency(folder: Path, repeat: int, tmp: str) -> None:
                                    [folder / SPQR_FILES[p] for p in ("classifier", "detector")])
         graph.write(Path(tmp) / "spqr.h5", outputs)
         x = rng.uniform(0, 255, (2000, 32, 32, 1)).astype(np.float32)
-        _, us = compiled_nn.run(exe, Path(tmp) / "spqr.h5", x, Path(tmp), repeats=repeat)
+        us = compiled_nn.microseconds_per_sample(exe, Path(tmp) / "spqr.h5", x, Path(tmp), repeat)
         rows.append(("compiled_nn (1 patch a call)", 1, us * 1e-6))
     except compiled_nn.Unavailable as exc:
         print(f"(CompiledNN not measured: {exc})")

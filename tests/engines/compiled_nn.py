@@ -89,16 +89,22 @@ def runner() -> Path:
         pytest.skip(str(exc))
 
 
-def run(exe: Path, model: Path, inputs: np.ndarray, tmp: Path, repeats: int = 0) -> np.ndarray | tuple:
-    """``inputs`` [N, ...] (channels_last) through ``model`` in CompiledNN: [N, sum of output sizes];
-    with ``repeats``, also the best of that many timed passes in microseconds per sample."""
+def _invoke(exe: Path, model: Path, inputs: np.ndarray, tmp: Path, *extra: str) -> tuple[np.ndarray, str]:
     inputs = np.ascontiguousarray(inputs, np.float32)
     (tmp / "in.f32").write_bytes(inputs.tobytes())
-    done = subprocess.run([str(exe), str(model), str(tmp / "in.f32"), str(tmp / "out.f32"),
-                           *([str(repeats)] if repeats else [])], capture_output=True, text=True, timeout=600)
+    done = subprocess.run([str(exe), str(model), str(tmp / "in.f32"), str(tmp / "out.f32"), *extra],
+                          capture_output=True, text=True, timeout=600)
     if done.returncode != 0:
         raise RuntimeError(f"CompiledNN failed on {model}:\n{done.stdout}\n{done.stderr}")
-    outputs = np.fromfile(tmp / "out.f32", np.float32).reshape(len(inputs), -1)
-    if not repeats:
-        return outputs
-    return outputs, float(done.stdout.split("us_per_sample")[1].split()[0])
+    return np.fromfile(tmp / "out.f32", np.float32).reshape(len(inputs), -1), done.stdout
+
+
+def run(exe: Path, model: Path, inputs: np.ndarray, tmp: Path) -> np.ndarray:
+    """``inputs`` [N, ...] (channels_last) through ``model`` in CompiledNN: [N, sum of output sizes]."""
+    return _invoke(exe, model, inputs, tmp)[0]
+
+
+def microseconds_per_sample(exe: Path, model: Path, inputs: np.ndarray, tmp: Path, repeats: int) -> float:
+    """The best of ``repeats`` timed passes of ``inputs`` through ``model``, a sample at a time."""
+    stdout = _invoke(exe, model, inputs, tmp, str(repeats))[1]
+    return float(stdout.split("us_per_sample")[1].split()[0])
