@@ -427,14 +427,15 @@ def radius_table(pooled: dict[tuple[str, int], list], labels: pd.DataFrame) -> s
     return "\n".join(lines)
 
 
-def versus_random(rows: list[dict]) -> str:
-    """Each initialisation minus random on the same fold and seed: mean ± 95% half-width over the
-    pairs; † where the interval excludes 0 (a difference beyond the fold-and-seed spread)."""
+def versus_recipe(rows: list[dict]) -> str:
+    """Each initialisation or variant minus the recipe (random init) on the same fold and seed: mean
+    ± 95% half-width over the pairs; † where the interval excludes 0 (a difference beyond the
+    fold-and-seed spread)."""
     table = pd.DataFrame(rows)
     table = table[table["recipe"].str.startswith("pipeline")]
     base = table[table["recipe"] == "pipeline"].set_index(["fold", "seed"])
     columns = [c for c in ("f1", "iou", "map_70_95", *FRAME_METRICS) if c in table]
-    lines = ["| init − random | pairs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    lines = ["| init or variant − recipe | pairs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
     for recipe, part in table[table["recipe"] != "pipeline"].groupby("recipe", sort=False):
         diff = part.set_index(["fold", "seed"])[columns] - base.loc[part.set_index(["fold", "seed"]).index, columns]
         cells = []
@@ -460,6 +461,9 @@ def main(argv=None) -> int:
     parser.add_argument("--inits", nargs="+", default=[finetune_stage.RANDOM], metavar="INIT",
                         help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
                              "(each pretrained on the fold's training frames; compared with random per fold)")
+    parser.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "SECTION.KEY=VALUE"),
+                        help="also train the recipe (random init) with these overrides on top, as row 'pipeline NAME', "
+                             "compared with the recipe per fold and seed (repeatable)")
     parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
     parser.add_argument("--candidates-only", action="store_true",
                         help="the proposer and the candidates' coverage only (no patch models)")
@@ -487,6 +491,13 @@ def main(argv=None) -> int:
         for override in (*REAL_RECIPE, *args.set):
             _set(params, override)
         params_path.write_text(yaml.safe_dump(params))
+        variants = {}  # name -> its params file
+        for name, *overrides in args.variant:
+            varied = yaml.safe_load(params_path.read_text())
+            for override in overrides:
+                _set(varied, override)
+            variants[name] = Path(tmp) / f"params-{name}.yaml"
+            variants[name].write_text(yaml.safe_dump(varied))
         refine = build(RefineConfig, load_section(params_path, "refine"), "refine")
         detect_config = build(DetectConfig, load_section(params_path, "detect"), "detect")
         patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
@@ -502,6 +513,8 @@ def main(argv=None) -> int:
               f"sequences; {args.folds} grouped folds of {[len(f) for f in folds]} test frames "
               f"(loaded in {time.perf_counter() - started:.0f} s)")
         print("pipeline recipe: params.yaml with " + ", ".join((*REAL_RECIPE, *args.set)))
+        for name, *overrides in args.variant:
+            print(f"pipeline {name}: the recipe with " + ", ".join(overrides))
         rows = []
         pooled: dict[tuple[str, int], list] = {}  # (recipe, seed) -> each fold's (test frames, detections)
         for k, test_ids in enumerate(folds):
@@ -559,6 +572,9 @@ def main(argv=None) -> int:
                             lambda s=seed, k=k, i=init, m=miner: pipeline_recipe(
                                 params_path, data, i, s, pretext_dir, Path(tmp) / f"fold{k}-{i}-{s}", m))
                            for init in args.inits]
+                recipes += [(f"pipeline {name}", lambda s=seed, k=k, n=name, v=varied, m=miner: pipeline_recipe(
+                    v, data, finetune_stage.RANDOM, s, pretext_dir, Path(tmp) / f"fold{k}-{n}-{s}", m))
+                    for name, varied in variants.items()]
                 if not args.no_reference:
                     recipes.append(("reference", lambda s=seed: reference_recipe(train_ids, frames, labels, s)))
                 for name, train in recipes:
@@ -580,9 +596,9 @@ def main(argv=None) -> int:
             print("\nFull-frame AP@0.5 / mAP@.70-.95 per ball radius (px), the test folds pooled (every frame "
                   "scored by the model that did not see it; balls of other sizes left out as COCO does):\n")
             print(radius_table(pooled, labels))
-        if len(args.inits) > 1 and finetune_stage.RANDOM in args.inits:
+        if (len(args.inits) > 1 and finetune_stage.RANDOM in args.inits) or variants:
             print()
-            print(versus_random(rows))
+            print(versus_recipe(rows))
         print(f"\n{time.perf_counter() - started:.0f} s in all")
     return 0
 

@@ -152,6 +152,18 @@ class KerasGraph:
         weights = [("gamma", gamma), ("beta", beta), ("moving_mean", mean), ("moving_variance", var)]
         return self._add("BatchNormalization", config, [x], x.shape, name, weights)
 
+    def scale_shift(self, x: Tensor, scale: np.ndarray | float, shift: np.ndarray | float,
+                    name: str | None = None) -> Tensor:
+        """``x * scale + shift`` per channel (the last axis; a scalar broadcasts): a BatchNormalization
+        layer of unit variance and no epsilon on an image, a diagonal Dense layer on a flat tensor."""
+        channels = x.shape[-1]
+        scale = np.broadcast_to(np.asarray(scale, np.float32).reshape(-1), (channels,))
+        shift = np.broadcast_to(np.asarray(shift, np.float32).reshape(-1), (channels,))
+        if len(x.shape) == 1:
+            return self.dense(x, np.diag(scale), shift, name=name)
+        zeros = np.zeros(channels, np.float32)
+        return self.batch_norm(x, scale, shift, zeros, zeros + 1, eps=0.0, name=name)
+
     def flatten(self, x: Tensor, name: str | None = None) -> Tensor:
         shape = self._spatial(x, "flatten")
         return self._add("Flatten", {"data_format": "channels_last"}, [x], (int(np.prod(shape)),), name,
@@ -208,8 +220,8 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
               ) -> tuple[KerasGraph, list[Tensor]]:
     """One Keras model of a chain of ONNX graphs: ``trunk`` (image in, features out) feeding each
     of ``heads`` (features in, one output each), such as SPQR's three files. Reads the operators
-    such models are made of (Conv, Relu, MaxPool, Add, Reshape to flat, Gemm, Sigmoid) and
-    refuses any other; a Sigmoid's input is clipped to +-``clip_logits`` first (see
+    such models are made of (Conv, Relu, MaxPool, Add, Reshape to flat, Gemm, Sigmoid, and Mul /
+    Add by a per-channel constant: an input normalisation, a rescaled output) and refuses any other; a Sigmoid's input is clipped to +-``clip_logits`` first (see
     :meth:`KerasGraph.activation`). Returns the graph and its outputs, in the order of ``heads``."""
     import onnx
     from onnx import numpy_helper
@@ -234,6 +246,9 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
             if node.op_type == "Constant":
                 consts[node.output[0]] = numpy_helper.to_array(attrs["value"])
                 continue
+            if node.op_type == "Identity" and node.input[0] in weights:  # equal initialisers, stored once
+                weights[node.output[0]] = weights[node.input[0]]
+                continue
             if node.op_type == "Conv":
                 w = weights[node.input[1]]
                 b = weights[node.input[2]] if len(node.input) > 2 else None
@@ -246,6 +261,8 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
                     out = graph.depthwise_conv2d(args[0], w, stride=stride, padding=pad)
                 else:
                     raise ValueError(f"{path}: {node.name}: grouped convolutions other than bias-free depthwise")
+            elif node.op_type == "Identity":
+                out = args[0]
             elif node.op_type == "Relu":
                 out = graph.relu(args[0])
             elif node.op_type == "MaxPool":
@@ -254,13 +271,23 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
                         attrs.get("pads", [0])):
                     raise ValueError(f"{path}: {node.name}: only non-overlapping unpadded max pools are supported")
                 out = graph.max_pool(args[0], size)
+            elif node.op_type in ("Mul", "Add") and len(args) == 1:  # one operand a constant
+                name = next(i for i in node.input if i not in local)
+                value = consts.get(name, weights.get(name))
+                channels, flat = args[0].shape[-1], len(args[0].shape) == 1
+                per_channel = value is not None and value.size == channels and (
+                    value.shape[-1] == channels if flat else value.ndim == 4 and value.shape[1] == channels)
+                if value is None or not (value.size == 1 or per_channel):
+                    raise ValueError(f"{path}: {node.name}: {node.op_type} by a constant other than per channel")
+                out = (graph.scale_shift(args[0], value, 0.0) if node.op_type == "Mul"
+                       else graph.scale_shift(args[0], 1.0, value))
             elif node.op_type == "Add":
                 out = graph.add(args[0], args[1])
             elif node.op_type in ("Reshape", "Flatten"):
                 shape = consts.get(node.input[1], weights.get(node.input[1])) if node.op_type == "Reshape" else [-1, -1]
                 if shape is None or len(shape) != 2 or attrs.get("axis", 1) != 1:
                     raise ValueError(f"{path}: {node.name}: only a flattening to [N, features] is supported")
-                out = graph.flatten(args[0])
+                out = args[0] if len(args[0].shape) == 1 else graph.flatten(args[0])  # flat already: nothing to do
             elif node.op_type == "Gemm":
                 if attrs.get("transB", 0) != 1 or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0:
                     raise ValueError(f"{path}: {node.name}: only Gemm with transB=1, alpha = beta = 1 is supported")

@@ -17,6 +17,7 @@ from pipeline.keras_h5 import KerasGraph
 
 sys.path.insert(0, str(Path(__file__).parent / "engines"))
 import compiled_nn  # noqa: E402
+from real_patches import REAL, SPQR_MODEL, real_grey_patches  # noqa: E402
 
 
 class SpqrLayoutNet(nn.Module):
@@ -146,37 +147,6 @@ def test_compiled_nn_sigmoid_breaks_beyond_88_and_clipped_logits_fix_it(tmp_path
         outputs[clipped] = compiled_nn.run(exe, tmp_path / f"{clipped}.h5", logits.reshape(-1, 1, 1, 1), tmp_path)[:, 0]
     assert outputs[False][logits == -100] > 0.5 and outputs[False][logits == 100] < 0.5  # the quirk
     np.testing.assert_allclose(outputs[True], expected, rtol=0, atol=1e-2)
-
-
-SPQR_MODEL = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "spl-roboeireann"
-
-
-def real_grey_patches(n: int = 1000) -> np.ndarray:
-    """``n`` grey patches [N, 32, 32] of the RoboEireann frames, cut as SPQR's robot cuts them: half
-    at labelled balls (the spot moved up to a radius), half at random places of the same size."""
-    import cv2
-
-    from pipeline import spqr
-
-    rng = np.random.default_rng(0)
-    out = []
-    labels = sorted((REAL / "labels").glob("*.txt"))
-    while len(out) < n:
-        label = labels[int(rng.integers(len(labels)))]
-        rows = [line.split() for line in label.read_text().split("\n") if line.startswith("0 ")]
-        if not rows:
-            continue
-        image = next((REAL / "images").glob(label.stem + ".*"))
-        frame = spqr.grey(cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB))
-        height, width = frame.shape
-        cx, cy, w, h = (float(v) for v in rows[int(rng.integers(len(rows)))][1:])
-        r = (w * width + h * height) / 4
-        side = spqr.window_side(r)
-        spot = (int(cx * width + rng.uniform(-r, r)), int(cy * height + rng.uniform(-r, r)))
-        out.append(spqr.extract_patch(frame, spot, side))
-        out.append(spqr.extract_patch(frame, (int(rng.integers(width)), int(rng.integers(height))), side))
-    return np.stack(out[:n])
 
 
 @pytest.mark.skipif(not (SPQR_MODEL / "feature_extractor_spqr.onnx").is_file() or not REAL.is_dir(),

@@ -117,3 +117,78 @@ def test_relu_sits_after_each_pool():
     empty = FeatureExtractor(ModelConfig(backbone_layers=0))
     assert len(empty.stages[2]) == 1  # a stage without layers is only its pool
     assert empty(torch.rand(2, 3, 32, 32) * 255).shape == (2, 32, 4, 4)
+
+
+def test_spqr_pool_layout_has_a_sixth_of_the_multiply_adds():
+    def macs(config):
+        sizes, side = [], config.patch_size
+        layer = 0
+        for stage in FeatureExtractor(config).stages:
+            for module in stage:
+                if isinstance(module, torch.nn.MaxPool2d):
+                    side //= 2
+                elif hasattr(module, "pointwise"):
+                    layer += 1
+                    cin, cout = module.pointwise.in_channels, module.pointwise.out_channels
+                    sizes.append(side * side * (9 * cin + cin * cout))
+        return sum(sizes), layer
+
+    default, layers = macs(ModelConfig())
+    early, same_layers = macs(ModelConfig(pool_after=(1, 2, 3)))
+    assert layers == same_layers == 12
+    # By hand, per layer side^2 x (9 cin + cin cout): 32^2 x 51 + 32^2 x 200 + 16^2 x 656 + 3 x 16^2 x 1312
+    # + 6 x 8^2 x 1312; and 32^2 x 51 + 16^2 x 200 + 8^2 x 656 + 9 x 4^2 x 1312.
+    assert default == 1_936_384 and early == 334_336
+    assert FeatureExtractor(ModelConfig(pool_after=(1, 2, 3)))(torch.rand(2, 3, 32, 32)).shape == (2, 32, 4, 4)
+
+
+def test_grey_models_take_the_y_channel_exactly_as_opencv_computes_it():
+    import cv2
+    import numpy as np
+
+    from pipeline.models.detector import luma
+
+    rgb = np.random.default_rng(0).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    want = np.stack([cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in rgb]).astype(np.float32)
+    got = luma(torch.from_numpy(rgb).permute(0, 3, 1, 2))[:, 0].numpy()
+    np.testing.assert_array_equal(got, want)
+    detector = BallDetector(ModelConfig(input="grey")).eval()
+    assert detector.extractor.stages[0][0].depthwise.in_channels == 1
+    with torch.no_grad():  # an RGB batch and its Y give the same outputs
+        a = detector(torch.from_numpy(rgb).permute(0, 3, 1, 2).float())
+        b = detector(torch.from_numpy(want)[:, None])
+    torch.testing.assert_close(a, b)
+
+
+def test_folded_batchnorm_computes_what_eval_mode_batchnorm_computes():
+    from pipeline.models.detector import fold_batchnorm
+
+    torch.manual_seed(0)
+    detector = BallDetector(ModelConfig(norm="batch", input="grey", pool_after=(1, 2, 3)))
+    with torch.no_grad():
+        for m in detector.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-1, 1)
+                m.running_var.uniform_(0.5, 2)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.5, 0.5)
+    detector.eval()
+    folded = fold_batchnorm(detector)
+    assert folded.config.norm == "none" and not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert folded.extractor.stages[0][0].pointwise.bias is not None
+    x = torch.rand(8, 1, 32, 32) * 255
+    with torch.no_grad():
+        for got, want in zip(folded(x), detector(x)):
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    group = BallDetector()
+    assert fold_batchnorm(group) is group
+
+
+def test_residual_after_relu_is_spqrs_order():
+    config = ModelConfig(norm="none", residual_after_relu=True, backbone_layers=1)
+    layer = FeatureExtractor(config).stages[-1][0]  # the residual layer: the last stage, before its pool
+    assert layer.residual
+    x = torch.randn(2, 32, 4, 4)
+    with torch.no_grad():
+        want = torch.relu(layer.pointwise(layer.depthwise(x))) + x
+        torch.testing.assert_close(layer(x.clone()), want)
