@@ -529,6 +529,7 @@ stages:
       - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/keras_h5.py
       - pipeline/labelers
       - pipeline/labels.py
       - pipeline/logs
@@ -541,6 +542,7 @@ stages:
       - pipeline/schema.py
       - pipeline/spqr.py
       - pipeline/store.py
+      - pipeline/targets.py
       - pipeline/windows.py
     params:
       - detect
@@ -569,6 +571,7 @@ stages:
       - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/keras_h5.py
       - pipeline/labelers
       - pipeline/labels.py
       - pipeline/logs
@@ -581,6 +584,7 @@ stages:
       - pipeline/schema.py
       - pipeline/spqr.py
       - pipeline/store.py
+      - pipeline/targets.py
       - pipeline/windows.py
     params:
       - detect
@@ -593,12 +597,13 @@ stages:
           cache: false
 
   export:
-    desc: The final model of the run chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked), the proposer -> models/ball_proposer.onnx, + model card
+    desc: The final model of the run chosen on validation loss -> models/ball_detector.onnx (dynamic batch, parity-checked), the robots' files -> models/robot (SPQR's three ONNX, CompiledNN's .h5), the proposer -> models/ball_proposer.onnx, + model card
     cmd: >-
       python -m pipeline export --results metrics/results.json --model models/final/final.pt
       --out models/ball_detector.onnx --card models/model_card.md
       --detect reports/detect/metrics.json reports/detect/real.json
       --proposer models/proposer.pt --proposer-out models/ball_proposer.onnx
+      --robot-out models/robot
     deps:
       - reports/params/check.json
       - models/proposer.pt
@@ -611,6 +616,7 @@ stages:
       - pipeline/fullframe.py
       - pipeline/imaging.py
       - pipeline/inference.py
+      - pipeline/keras_h5.py
       - pipeline/labelers
       - pipeline/metrics.py
       - pipeline/models
@@ -619,6 +625,7 @@ stages:
       - pipeline/schema.py
       - pipeline/spqr.py
       - pipeline/store.py
+      - pipeline/targets.py
       - pipeline/windows.py
     params:
       - export
@@ -626,6 +633,7 @@ stages:
       - models/ball_detector.onnx
       - models/ball_proposer.onnx
       - models/model_card.md
+      - models/robot
 
 # One chart per file of each folder (report writes one per initialisation of finetune.inits), each
 # comparing revisions / experiments; the PNGs render offline in `dvc plots show` (the charts load

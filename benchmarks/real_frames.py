@@ -22,6 +22,11 @@ in the same run:
 * **spqr published**: SPQR's deployed three-file model (``--published``, by default
   ``../shared/models/spqr-2024``) as it is, no training: grey patches as their robot feeds them
   (``pipeline.spqr.SpqrScorer``), once per fold.
+  With ``--inits ... spqr`` the same model is also fine-tuned by the recipe (``pipeline spqr``:
+  ``python -m pipeline import-spqr`` reads it into the detector, grey, SPQR's layout).
+* **pipeline NAME** (``--variant NAME SECTION.KEY=VALUE ...``): the recipe with those overrides
+  on top, e.g. ``--variant grey pretext.model.input=grey``; compared with the recipe per fold and
+  seed.
 
 All are scored on the test frames' patches cut with one fixed protocol (``protocol_patches``:
 per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side; per frame
@@ -87,6 +92,7 @@ from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
 from pipeline.spqr import SpqrModel, SpqrScorer  # noqa: E402
+from pipeline.targets import import_spqr  # noqa: E402
 from pipeline.training import FrameData, PatchData  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -294,13 +300,17 @@ def coverage_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: PatchData, pretext_dir: Path) -> None:
+def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: PatchData, pretext_dir: Path,
+                   published: Path) -> None:
     """``pretext_dir/<init>.pt`` as stage ``pretrain@<init>`` or ``maml`` makes it, on the fold's
-    train / val patches (once per fold: the study pretrains once and fine-tunes per seed)."""
+    train / val patches (once per fold: the study pretrains once and fine-tunes per seed); ``spqr``:
+    the ``published`` model as ``python -m pipeline import-spqr`` reads it."""
     out = pretext_dir / f"{init}.pt"
     if init == finetune_stage.RANDOM or out.is_file():
         return
-    if init == "maml":
+    if init == "spqr":
+        import_spqr(published, out)
+    elif init == "maml":
         maml_stage(pretext_dir, out, pretext_dir / "maml.csv", None, maml_config(params_path), progress=False,
                    data=data, table=table)
     else:
@@ -460,7 +470,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")
     parser.add_argument("--inits", nargs="+", default=[finetune_stage.RANDOM], metavar="INIT",
                         help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
-                             "(each pretrained on the fold's training frames; compared with random per fold)")
+                             "(each pretrained on the fold's training frames; compared with random per fold), spqr "
+                             "(the --published model, fine-tuned)")
     parser.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "SECTION.KEY=VALUE"),
                         help="also train the recipe (random init) with these overrides on top, as row 'pipeline NAME', "
                              "compared with the recipe per fold and seed (repeatable)")
@@ -564,7 +575,7 @@ def main(argv=None) -> int:
             pretext_dir.mkdir()
             for init in args.inits:
                 t0 = time.perf_counter()
-                initialisation(params_path, init, table, data, pretext_dir)
+                initialisation(params_path, init, table, data, pretext_dir, args.published)
                 if init != finetune_stage.RANDOM:
                     print(f"fold {k} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
             for seed in [] if args.candidates_only else args.seeds:

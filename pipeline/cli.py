@@ -285,8 +285,20 @@ def _export(args: argparse.Namespace) -> None:
                     Path(args.torchscript) if args.torchscript else None, detect_metrics=args.detect or [],
                     model=Path(args.model) if args.model else None,
                     proposer=Path(args.proposer) if args.proposer else None,
-                    proposer_onnx=Path(args.proposer_out) if args.proposer_out else None)
+                    proposer_onnx=Path(args.proposer_out) if args.proposer_out else None,
+                    robot=Path(args.robot_out) if args.robot_out else None)
     print(result.summary())
+
+
+def _import_spqr(args: argparse.Namespace) -> None:
+    from pipeline.models import count_parameters
+    from pipeline.targets import import_spqr
+
+    out = Path(args.out)
+    detector = import_spqr(Path(args.model), out)
+    hint = (f"; finetune.inits: [{out.stem}, ...] fine-tunes from it" if out.parent == Path("models/pretext") else
+            "; finetune.inits names checkpoints of models/pretext/")
+    print(f"import-spqr: {args.model} -> {out} ({count_parameters(detector):,} weights{hint})")
 
 
 def _check_params(args: argparse.Namespace) -> None:
@@ -583,9 +595,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torchscript", help="TorchScript path when export.torchscript (default: beside --out, .pt)")
     p.add_argument("--proposer", help="also export this proposer checkpoint (models/proposer.pt)")
     p.add_argument("--proposer-out", help="its ONNX file (default: ball_proposer.onnx beside --out)")
+    p.add_argument("--robot-out", help="folder for the robots' files: SPQR's three ONNX files (spqr/) and "
+                                       "CompiledNN's Keras HDF5 (compiled_nn/), with their contract (README.md)")
     p.add_argument("--detect", nargs="+", metavar="JSON", help="full-frame AP files of detect runs (--metrics), "
                                                                "for the model card")
     p.set_defaults(run=_export)
+
+    p = sub.add_parser("import-spqr", help="a model in SPQR's three-file layout -> an initialisation checkpoint",
+                       description="Read a ball detector in SPQR's three-file ONNX layout (their published "
+                                   "feature_extractor_spqr.onnx, classification_spqr.onnx, detection_spqr.onnx, or "
+                                   "ours from export) into this pipeline's detector, checked against the files in "
+                                   "ONNX Runtime, and write it as a checkpoint that finetune.inits can name.")
+    p.add_argument("--model", required=True, help="folder of the three ONNX files")
+    p.add_argument("--out", default="models/pretext/spqr.pt", help="checkpoint (default: %(default)s)")
+    p.set_defaults(run=_import_spqr)
     return parser
 
 

@@ -1,10 +1,13 @@
-"""Stage ``export``: the chosen detector -> ``models/ball_detector.onnx`` + ``models/model_card.md``.
+"""Stage ``export``: the chosen detector -> ``models/ball_detector.onnx``, the robots' files in
+``models/robot/`` (``pipeline.targets``: SPQR's three ONNX files, CompiledNN's Keras HDF5) and
+``models/model_card.md``.
 
 The model is the one the evaluate stage chose on the validation loss (``results["best"]
-["checkpoint"]`` of ``metrics/results.json``), never one chosen by test. The ONNX contract,
-pinned by tests/test_export.py:
+["checkpoint"]`` of ``metrics/results.json``), never one chosen by test; BatchNorm is folded into
+the convolutions before anything is written. The ONNX contract, pinned by tests/test_export.py:
 
-    input  patch      float32 [N, 3, S, S]  RGB, 0..255 (the model normalises itself)
+    input  patch      float32 [N, C, S, S]  RGB (C 3) or grey (C 1, the camera's Y), 0..255
+                                            (the model normalises itself)
     output ball_prob  float32 [N]           P(ball), after the sigmoid
     output xyr        float32 [N, 3]        ball centre x, y and radius as fractions of the patch side
 
@@ -35,12 +38,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline import store
+from pipeline import spqr, store, targets
 from pipeline.errors import InputError
 from pipeline.fullframe import FULL_FRAME_HEADER, full_frame_rows, read_detect_metrics
 from pipeline.inference import ort_session
 from pipeline.limits import setting
 from pipeline.models import BallDetector, BallProposer, load_checkpoint, load_into_detector, load_proposer
+from pipeline.models.detector import fold_batchnorm
 
 INPUT = "patch"
 OUTPUTS = ("ball_prob", "xyr")
@@ -59,7 +63,7 @@ class ExportConfig:
 
 
 class Deployed(nn.Module):
-    """The detector as deployed: raw RGB patches -> (P(ball) [N], xyr [N, 3])."""
+    """The detector as deployed: raw patches -> (P(ball) [N], xyr [N, 3])."""
 
     def __init__(self, detector: BallDetector):
         super().__init__()
@@ -92,20 +96,21 @@ def best_checkpoint(results_json: str | Path) -> tuple[Path, dict]:
 
 
 def load_detector(checkpoint: str | Path) -> BallDetector:
+    """The checkpoint's detector in eval mode, BatchNorm folded (the function it has in eval mode)."""
     ckpt = load_checkpoint(checkpoint)
     detector = BallDetector(ckpt.config)
     report = load_into_detector(detector, ckpt)
     if report.missing or report.mismatched:
         raise InputError(checkpoint, f"not a complete detector checkpoint ({report.summary()})")
-    return detector.eval()
+    return fold_batchnorm(detector.eval())
 
 
 def onnx_bytes(detector: BallDetector, opset: int = 17, metadata: dict | None = None) -> bytes:
     """The serialised ONNX model of ``detector`` under the contract above."""
     import onnx
 
-    size = detector.config.patch_size
-    example = torch.rand(2, 3, size, size) * 255
+    size, channels = detector.config.patch_size, detector.config.in_channels
+    example = torch.rand(2, channels, size, size) * 255
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
@@ -114,9 +119,9 @@ def onnx_bytes(detector: BallDetector, opset: int = 17, metadata: dict | None = 
                           opset_version=opset, do_constant_folding=True, dynamo=False)
     model = onnx.load_from_string(buf.getvalue())
     model.producer_name = "ssl-ball-pipeline"
-    model.doc_string = ("Ball detector: patch float32 [N,3,S,S] RGB 0..255 -> ball_prob float32 [N], "
-                        "xyr float32 [N,3] (centre x, y, radius as fractions of the patch side)")
-    for key, value in {"patch_size": str(size), **(metadata or {})}.items():
+    model.doc_string = (f"Ball detector: patch float32 [N,{channels},S,S] {detector.config.input} 0..255 -> "
+                        "ball_prob float32 [N], xyr float32 [N,3] (centre x, y, radius as fractions of the patch side)")
+    for key, value in {"patch_size": str(size), "input": detector.config.input, **(metadata or {})}.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, str(value)
     onnx.checker.check_model(model)
@@ -144,7 +149,7 @@ def proposer_onnx_bytes(proposer: BallProposer, opset: int = 17) -> bytes:
 
 
 def parity(detector: BallDetector, session, patches: np.ndarray) -> float:
-    """Max abs difference of both outputs, ONNX Runtime vs PyTorch, on float patches [N, 3, S, S]."""
+    """Max abs difference of both outputs, ONNX Runtime vs PyTorch, on float patches [N, C, S, S]."""
     patches = np.ascontiguousarray(patches, np.float32)
     with torch.inference_mode():
         prob, xyr = Deployed(detector)(torch.from_numpy(patches))
@@ -162,13 +167,21 @@ class ExportResult:
     onnx_bytes: int
     proposer_onnx: Path | None = None
     proposer_diff: float = math.nan
+    robot: Path | None = None
+    robot_problems: list[str] | None = None  # why the robots' files are not there; empty when they are
+    robot_diff: float = math.nan
 
     def summary(self) -> str:
         ts = f", TorchScript {self.torchscript}" if self.torchscript else ""
         proposer = (f"; proposer -> {self.proposer_onnx} (max |diff| {self.proposer_diff:.2e})"
                     if self.proposer_onnx else "")
+        robot = ""
+        if self.robot is not None:
+            robot = (f"; robots: no files in {self.robot} ({'; '.join(self.robot_problems)})" if self.robot_problems
+                     else f"; robots -> {self.robot}/{ROBOT_SPQR} (ONNX Runtime max |diff| {self.robot_diff:.2e}), "
+                          f"{self.robot}/{ROBOT_COMPILED_NN}/{targets.KERAS_FILE}")
         return (f"export: {self.checkpoint} -> {self.onnx} ({self.onnx_bytes / 1024:.0f} KiB; ONNX Runtime vs PyTorch "
-                f"max |diff| {self.max_diff:.2e}), card {self.card}{ts}{proposer}")
+                f"max |diff| {self.max_diff:.2e}), card {self.card}{ts}{proposer}{robot}")
 
 
 def export_proposer(checkpoint: str | Path, onnx_path: str | Path, config: ExportConfig, seed: int = 0) -> float:
@@ -190,24 +203,75 @@ def export_proposer(checkpoint: str | Path, onnx_path: str | Path, config: Expor
     return diff
 
 
+ROBOT_SPQR, ROBOT_COMPILED_NN = "spqr", "compiled_nn"
+
+
+def write_robot_folder(detector: BallDetector, folder: str | Path, config: ExportConfig) -> tuple[list[str], float]:
+    """``folder`` (replaced atomically): ``spqr/`` (SPQR's three files, checked in ONNX Runtime),
+    ``compiled_nn/ball_detector.h5`` and a README with their contract; or, for a model the robots
+    cannot run, only the README saying why. Returns (those reasons, the SPQR files' parity)."""
+    problems = targets.robot_problems(detector.config)
+    diff = math.nan
+    with store.atomic_dir(folder) as tmp:
+        if not problems:
+            diff = targets.write_spqr_folder(detector, tmp / ROBOT_SPQR, config.opset)
+            (tmp / ROBOT_COMPILED_NN).mkdir()
+            targets.write_compiled_nn(tmp / ROBOT_SPQR, tmp / ROBOT_COMPILED_NN / targets.KERAS_FILE)
+        (tmp / "README.md").write_text("\n".join(robot_contract(detector, problems)) + "\n")
+    return problems, diff
+
+
+def robot_contract(detector: BallDetector, problems: list[str]) -> list[str]:
+    """The robots' files and how a robot feeds them (Markdown lines, for the folder's README and the card)."""
+    lines = ["## On the robot", ""]
+    if problems:
+        return lines + ["No robot files: this model is not one the robots' engines run (" + "; ".join(problems)
+                        + "). Train it with `pretext.model: {input: grey, norm: batch}` (params.yaml).", ""]
+    s = detector.config.patch_size
+    t = spqr.THRESHOLDS
+    return lines + [
+        f"Both take grey patches (the camera's Y channel), float32 0..255 without scaling, {s} x {s}: a square "
+        "window around a ball spot of side `(int(3.5 r) + 4) & ~3` (r: the ball's expected radius there, "
+        "from the camera matrix), resampled without interpolation (B-Human's `PatchUtilities::extractPatch`, "
+        "fast). Outputs: the ball probability and x, y, r in patch pixels (0..32); the ball in the image: "
+        f"`x = (out_x - {s // 2}) * side / {s} + spot_x`, likewise y, `r = out_r * side / {s}`.", "",
+        f"- `{ROBOT_SPQR}/`: SPQR's layout for `BallPerceptorOnnx` (ONNX Runtime): replace the three files of "
+        "`Config/NeuralNets/BallPerceptor/`, nothing else.", "",
+        "  | file | input | output |", "  |---|---|---|",
+        f"  | `{spqr.FILES['features']}` | `{targets.INPUT}` float32 [N, 1, {s}, {s}] | `{targets.FEATURES}` "
+        f"[N, {detector.config.feature_dim}] |",
+        f"  | `{spqr.FILES['classifier']}` | the features | `{targets.CLASSIFICATION}` [N, 1], a probability |",
+        f"  | `{spqr.FILES['detector']}` | the features | `{targets.DETECTION}` [N, 3]: x, y, r in patch pixels |", "",
+        f"  Their thresholds (`ballPerceptorOnnx.cfg`): guessed {t['guessed']}, accept {t['accept']}, "
+        f"ensure {t['ensure']}.", "",
+        f"- `{ROBOT_COMPILED_NN}/{targets.KERAS_FILE}`: a Keras 2 HDF5 file for B-Human's CompiledNN (B-Human, "
+        f"HULKs), only CompiledNN's layers: input (None, {s}, {s}, 1) channels_last, outputs the probability "
+        "[N, 1] and x, y, r [N, 3] in patch pixels, in that order. CompiledNN approximates the sigmoid "
+        "(probabilities within 1e-2).", ""]
+
+
 def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Path, config: ExportConfig,
            torchscript_path: str | Path | None = None, seed: int = 0,
            detect_metrics: list[str | Path] = (), model: str | Path | None = None,
-           proposer: str | Path | None = None, proposer_onnx: str | Path | None = None) -> ExportResult:
+           proposer: str | Path | None = None, proposer_onnx: str | Path | None = None,
+           robot: str | Path | None = None) -> ExportResult:
     """Export the validation-chosen detector, or ``model`` (the final model of that choice); every
     output is written atomically, the ONNX file only after it passed the parity check.
     ``detect_metrics``: full-frame AP files of the detect stages, for the model card.
-    ``proposer``: also the proposer checkpoint, as ``proposer_onnx``."""
+    ``proposer``: also the proposer checkpoint, as ``proposer_onnx``. ``robot``: the robots' files
+    into that folder (:func:`write_robot_folder`)."""
     checkpoint, results = best_checkpoint(results_json)
     if model is not None:
         checkpoint = Path(model)
     detector = load_detector(checkpoint)
+    if robot is not None:  # before the ONNX file: a failure leaves every earlier output as it was
+        robot_problems, robot_diff = write_robot_folder(detector, robot, config)
     best = results["best"]
     data = onnx_bytes(detector, config.opset, {"checkpoint": str(checkpoint), "run": best.get("run", ""),
                                                 "init": best.get("init", ""), "chosen_by": best.get("chosen_by", "")})
     size = detector.config.patch_size
     rng = np.random.default_rng(seed)
-    patches = rng.uniform(0, 255, (32, 3, size, size)).astype(np.float32)
+    patches = rng.uniform(0, 255, (32, detector.config.in_channels, size, size)).astype(np.float32)
     diff = parity(detector, ort_session(data, threads=1), patches)
     if not diff <= config.tolerance:
         raise RuntimeError(f"ONNX Runtime differs from PyTorch by {diff:.3g} > {config.tolerance:g}; not exported")
@@ -226,11 +290,14 @@ def export(results_json: str | Path, onnx_path: str | Path, card_path: str | Pat
         proposer_onnx = Path(proposer_onnx or Path(onnx_path).with_name("ball_proposer.onnx"))
         proposer_diff = export_proposer(proposer, proposer_onnx, config, seed)
     card = model_card(checkpoint, results, detector, Path(onnx_path), diff, config, ts,
-                      read_detect_metrics(detect_metrics), proposer_onnx if proposer is not None else None)
+                      read_detect_metrics(detect_metrics), proposer_onnx if proposer is not None else None,
+                      Path(robot) if robot is not None else None)
     with store.atomic_file(card_path, "w") as f:
         f.write(card)
     return ExportResult(checkpoint, Path(onnx_path), Path(card_path), ts, diff, len(data),
-                        proposer_onnx if proposer is not None else None, proposer_diff)
+                        proposer_onnx if proposer is not None else None, proposer_diff,
+                        Path(robot) if robot is not None else None,
+                        robot_problems if robot is not None else None, robot_diff if robot is not None else math.nan)
 
 
 def _num(v, digits: int = 3) -> str:
@@ -241,7 +308,7 @@ def _num(v, digits: int = 3) -> str:
 
 def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_path: Path, diff: float,
                config: ExportConfig, torchscript: Path | None = None, full_frame: list[dict] | None = None,
-               proposer_onnx: Path | None = None) -> str:
+               proposer_onnx: Path | None = None, robot: Path | None = None) -> str:
     """The model card (Markdown): what the model is, what it was trained on, how well it does,
     its input / output contract and how to run it."""
     from pipeline.models import count_parameters
@@ -264,8 +331,9 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
            "out from it. The metrics below are those of the study's run, trained on the train split only: the "
            "estimate of how this model does on frames it has not seen.", ""] if final else []),
         f"{count_parameters(detector):,} parameters: a depthwise-separable feature extractor "
-        f"(channels {list(cfg.channels)}, {cfg.backbone_layers} residual layers, {cfg.norm} norm) and two heads "
-        "(ball / no ball; ball centre and radius).", "",
+        f"(channels {list(cfg.channels)}, {cfg.backbone_layers} residual layers, pools after layers "
+        f"{list(cfg.pool_after)}, {cfg.norm} norm{', folded into the convolutions' if cfg.norm == 'none' else ''}, "
+        f"{cfg.input} input) and two heads (ball / no ball; ball centre and radius).", "",
         "## Training data", "",
         f"- fine-tuned on {run.get('train_patches', '?')} training patches ({s}x{s}) of the split stage's "
         "train split (`data/splits`; on `dvc repro`'s default data, the demo's simulated NAO logs in four "
@@ -307,8 +375,10 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         "## Input format and ONNX contract", "",
         f"File `{onnx_path.name}` (opset {config.opset}, batch axis `N` dynamic):", "",
         "| name | dtype | shape | meaning |", "|---|---|---|---|",
-        f"| input `patch` | float32 | [N, 3, {s}, {s}] | RGB (not BGR), values 0..255, not normalised: the model "
-        "subtracts its own mean / std |",
+        (f"| input `patch` | float32 | [N, 3, {s}, {s}] | RGB (not BGR), values 0..255, not normalised: the model "
+         "subtracts its own mean / std |" if cfg.input == "rgb" else
+         f"| input `patch` | float32 | [N, 1, {s}, {s}] | grey (the camera's Y; from RGB: OpenCV's COLOR_RGB2GRAY), "
+         "values 0..255, not normalised: the model subtracts its own mean / std |"),
         "| output `ball_prob` | float32 | [N] | probability of a ball (sigmoid applied) |",
         "| output `xyr` | float32 | [N, 3] | ball centre x, y and radius r as fractions of the patch side "
         "(0 = left / top edge) |", "",
@@ -323,7 +393,7 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
         "import numpy as np, onnxruntime as ort",
         "opts = ort.SessionOptions(); opts.intra_op_num_threads = 1; opts.inter_op_num_threads = 1",
         f"session = ort.InferenceSession('{onnx_path}', opts, providers=['CPUExecutionProvider'])",
-        f"patches = np.zeros((16, 3, {s}, {s}), np.float32)  # RGB 0..255",
+        f"patches = np.zeros((16, {cfg.in_channels}, {s}, {s}), np.float32)  # {cfg.input} 0..255",
         "ball_prob, xyr = session.run(['ball_prob', 'xyr'], {'patch': patches})",
         "```", "",
         *([f"The candidates on whole frames: `{proposer_onnx}` (the proposer; same session options). Input "
@@ -344,4 +414,10 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
     ]
     if torchscript is not None:
         lines += ["", f"TorchScript: `torch.jit.load('{torchscript}')(patch)` -> (ball_prob, xyr), same contract."]
+    if robot is not None:
+        lines += ["", *robot_contract(detector, targets.robot_problems(cfg))]
+        if not targets.robot_problems(cfg):
+            lines += [f"The files are in `{robot}/`; ONNX Runtime runs them as `BallPerceptorOnnx` does and matched "
+                      "PyTorch at export (`tests/test_targets.py` checks both files in ONNX Runtime and in "
+                      "CompiledNN on real patches)."]
     return "\n".join(lines) + "\n"

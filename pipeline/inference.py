@@ -44,14 +44,20 @@ class TorchScorer:
 
 
 class OnnxScorer:
-    """The exported model (``pipeline.export``) in ONNX Runtime, same call as :class:`TorchScorer`."""
+    """The exported model (``pipeline.export``) in ONNX Runtime, same call as :class:`TorchScorer`;
+    a grey model (input [N, 1, S, S]) gets the patches' Y channel, as the PyTorch model computes it."""
 
     def __init__(self, path: str | Path, threads: int = 0):
         self.session = ort_session(path, threads)
         shape = self.session.get_inputs()[0].shape
         self.patch_size = int(shape[2])
+        self.grey = shape[1] == 1
 
     def __call__(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.grey and patches.shape[-1] == 3:
+            from pipeline.spqr import grey
+
+            patches = np.stack([grey(p) for p in patches])[..., None]
         x = np.ascontiguousarray(patches.transpose(0, 3, 1, 2), np.float32)
         prob, xyr = self.session.run(["ball_prob", "xyr"], {"patch": x})
         return prob, xyr

@@ -227,3 +227,51 @@ def test_the_proposer_is_exported_beside_the_detector_and_proposes_as_in_pytorch
     assert np.allclose(from_onnx, from_torch, atol=1e-2)
     with pytest.raises(InputError, match=r"ball_detector\.onnx: not an exported proposer"):
         LearnedProposals(tmp_path / "ball_detector.onnx")
+
+
+def test_a_deployable_model_goes_to_the_robots_folder_folded_and_grey(tmp_path):
+    from pipeline import spqr
+    from pipeline.inference import OnnxScorer
+    from pipeline.targets import reference_outputs
+
+    config = ModelConfig(input="grey", norm="batch", pool_after=(1, 2, 3), xyr_output="linear")
+    torch.manual_seed(0)
+    detector = BallDetector(config)
+    with torch.no_grad():
+        for m in detector.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-1, 1)
+                m.running_var.uniform_(0.5, 2)
+    extractor, heads = split_state(detector)
+    ckpt = tmp_path / "final.pt"
+    save_checkpoint(ckpt, kind="detector", extractor_state=extractor, heads_state=heads, config=config)
+    result = export(_results(tmp_path / "results.json", ckpt), tmp_path / "ball_detector.onnx",
+                    tmp_path / "card.md", ExportConfig(), robot=tmp_path / "robot")
+    assert result.robot_problems == [] and result.robot_diff < 1e-4
+    assert sorted(p.name for p in (tmp_path / "robot" / "spqr").iterdir()) == sorted(spqr.FILES.values())
+    assert (tmp_path / "robot" / "compiled_nn" / "ball_detector.h5").is_file()
+    model = onnx.load(str(tmp_path / "ball_detector.onnx"))
+    assert _dims(model.graph.input[0]) == ["N", 1, 32, 32]
+    assert "BatchNormalization" not in {n.op_type for n in model.graph.node}
+    # The single file, the three files and PyTorch agree; the scorer feeds the single file grey.
+    rgb = np.random.default_rng(0).integers(0, 256, (16, 32, 32, 3), dtype=np.uint8)
+    grey = np.stack([spqr.grey(p) for p in rgb])[:, None].astype(np.float32)
+    detector.eval()
+    want_prob, want_xyr = reference_outputs(detector, grey)
+    prob, xyr = OnnxScorer(tmp_path / "ball_detector.onnx")(rgb)
+    np.testing.assert_allclose(prob, want_prob, atol=1e-5)
+    np.testing.assert_allclose(xyr * 32, want_xyr, atol=1e-4)
+    prob3, xyr3 = spqr.SpqrModel(tmp_path / "robot" / "spqr")(grey)
+    np.testing.assert_allclose(xyr3, want_xyr, atol=1e-4)
+    card = (tmp_path / "card.md").read_text()
+    assert "## On the robot" in card and "Config/NeuralNets/BallPerceptor/" in card
+    assert "(int(3.5 r) + 4) & ~3" in (tmp_path / "robot" / "README.md").read_text()
+
+
+def test_a_group_norm_model_gets_a_robots_folder_that_says_why_it_is_empty(tmp_path):
+    ckpt = _checkpoint(tmp_path / "m.pt")
+    result = export(_results(tmp_path / "results.json", ckpt), tmp_path / "m.onnx", tmp_path / "card.md",
+                    ExportConfig(), robot=tmp_path / "robot")
+    assert [p.name for p in (tmp_path / "robot").iterdir()] == ["README.md"]
+    assert any("GroupNorm" in p for p in result.robot_problems) and any("input rgb" in p for p in result.robot_problems)
+    assert "norm: batch" in (tmp_path / "robot" / "README.md").read_text()

@@ -132,3 +132,18 @@ def test_compiled_nn_and_onnx_runtime_give_pytorchs_outputs_on_real_patches(sour
     got = compiled_nn.run(exe, tmp_path / targets.KERAS_FILE, patches.transpose(0, 2, 3, 1), tmp_path)
     np.testing.assert_allclose(got[:, 1:], want_xyr, rtol=0, atol=1e-4 * 32)
     np.testing.assert_allclose(got[:, 0], want_prob, rtol=0, atol=1e-2)  # CompiledNN's approximate sigmoid
+
+
+@needs_spqr
+def test_import_spqr_writes_an_initialisation_that_fine_tuning_starts_from(tmp_path, capsys):
+    from pipeline.cli import main
+    from pipeline.finetune import initial_detector
+
+    assert main(["import-spqr", "--model", str(SPQR_MODEL), "--out", str(tmp_path / "spqr.pt")]) == 0
+    assert "415,397 weights" in capsys.readouterr().out
+    detector, origin = initial_detector("spqr", 0, ModelConfig(), tmp_path)
+    assert origin["kind"] == "spqr" and origin["not_transferred"] == 0
+    assert detector.config.input == "grey" and detector.config.pool_after == (1, 2, 3)
+    patches = np.random.default_rng(2).uniform(0, 255, (8, 1, 32, 32)).astype(np.float32)
+    np.testing.assert_allclose(targets.reference_outputs(detector, patches)[1], spqr.SpqrModel(SPQR_MODEL)(patches)[1],
+                               atol=1e-4)
