@@ -1,7 +1,7 @@
 """Latency of the deployed ball detector, one CPU thread, one process.
 
     python benchmarks/latency.py [--model models/ball_detector.onnx | --checkpoint CKPT] [--frames 24]
-                                 [--spqr ../shared/models/spqr-2024]
+                                 [--spqr ../shared/models/spqr-2024 models/robot/spqr]
 
 Per-patch latency of the exported ONNX model in ONNX Runtime (intra_op = inter_op = 1 thread,
 graph optimisation ORT_ENABLE_ALL, and ORT_ENABLE_BASIC for comparison) at batch 1 and 16 (the
@@ -16,14 +16,17 @@ The learned generator runs the proposer of ``--proposer`` (default ``models/prop
 a ``dvc repro`` made it, else a randomly initialised one: the same network and cost; its random
 peaks only change how many detections are re-centred).
 
-A model in SPQR's three-file layout (``--spqr``, by default their published files where
-``../shared`` has them) is timed per patch as the robots run it: in ONNX Runtime (the three
+Each model in SPQR's three-file layout (``--spqr``, by default their published files where
+``../shared`` has them and ours, ``models/robot/spqr`` of stage export) is timed per patch as the
+robots run it: in ONNX Runtime (the three
 sessions chained, as ``BallPerceptorOnnx``) at batch 1 and 16, and in B-Human's CompiledNN (one
-Keras file of the three, ``pipeline.keras_h5.from_onnx``; CompiledNN runs a patch at a time),
+Keras file of the three, ``pipeline.keras_h5.from_onnx``, as export writes
+``models/robot/compiled_nn``; CompiledNN runs a patch at a time),
 built from ``../shared/vendor/CompiledNN`` as the tests build it.
 
 Without --model / --checkpoint the model is exported on the fly from a randomly initialised
-detector (same graph, same cost: latency does not depend on the weights). Each figure is the
+detector of ``params.yaml``'s model settings (``pretext.model``; same graph, same cost: latency
+does not depend on the weights). Each figure is the
 best of ``--repeat`` timed runs (the VM is noisy). With a GPU, eager PyTorch on CUDA is added.
 """
 
@@ -48,11 +51,14 @@ import torch  # noqa: E402
 from pipeline.detect import detect_frames  # noqa: E402
 from pipeline.inference import OnnxScorer  # noqa: E402
 from pipeline.export import load_detector, onnx_bytes  # noqa: E402
-from pipeline.models import BallDetector, BallProposer, ModelConfig, load_proposer  # noqa: E402
+from pipeline.models import BallDetector, BallProposer, load_proposer  # noqa: E402
+from pipeline.models.detector import fold_batchnorm  # noqa: E402
+from pipeline.params import build, load_section  # noqa: E402
 from pipeline.proposals import DetectConfig, LearnedProposals, make_generator  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
 from pipeline.spqr import FILES as SPQR_FILES  # noqa: E402
 from pipeline.spqr import SpqrModel  # noqa: E402
+from pipeline.study import PretextParams  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "engines"))
 import compiled_nn  # noqa: E402
@@ -113,7 +119,7 @@ def spqr_latency(folder: Path, repeat: int, tmp: str) -> None:
         rows.append(("compiled_nn (1 patch a call)", 1, us * 1e-6))
     except compiled_nn.Unavailable as exc:
         print(f"(CompiledNN not measured: {exc})")
-    print(f"\n{folder.name}: SPQR's three-file layout, 1 thread; best of {repeat}")
+    print(f"\n{folder}: SPQR's three-file layout, 1 thread; best of {repeat}")
     print(f"{'backend':<34} {'batch':>5} {'ms/batch':>9} {'ms/patch':>9}")
     for name, batch, t in rows:
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}")
@@ -125,8 +131,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="detector checkpoint for the PyTorch side (and the export)")
     parser.add_argument("--frames", type=int, default=24, help="640x480 frames for the detect figures")
     parser.add_argument("--repeat", type=int, default=5, help="timed loops per figure; the fastest counts")
-    parser.add_argument("--spqr", type=Path, default=SPQR_PUBLISHED,
-                        help="a model in SPQR's three-file layout to time in ONNX Runtime and CompiledNN")
+    parser.add_argument("--spqr", type=Path, nargs="+", default=[SPQR_PUBLISHED, Path("models/robot/spqr")],
+                        help="models in SPQR's three-file layout to time in ONNX Runtime and CompiledNN")
     parser.add_argument("--proposer", default="models/proposer.pt",
                         help="proposer checkpoint of the learned candidates (default: %(default)s where it exists)")
     args = parser.parse_args()
@@ -136,7 +142,9 @@ def main() -> None:
         detector = load_detector(args.checkpoint)
     else:
         torch.manual_seed(0)
-        detector = BallDetector(ModelConfig()).eval()
+        pretext = build(PretextParams, load_section(Path(__file__).resolve().parents[1] / "params.yaml", "pretext"),
+                        "pretext")
+        detector = fold_batchnorm(BallDetector(pretext.model_config()).eval())
     size = detector.config.patch_size
     tmp = tempfile.TemporaryDirectory()
     model = args.model
@@ -148,7 +156,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     rows = []
     for batch in (1, 16):
-        x = rng.uniform(0, 255, (batch, 3, size, size)).astype(np.float32)
+        x = rng.uniform(0, 255, (batch, detector.config.in_channels, size, size)).astype(np.float32)
         calls = 2000 if batch == 1 else 300
         for name, s in sessions.items():
             t = best_per_call(lambda s=s, x=x: s.run(None, {"patch": x}), calls, args.repeat)
@@ -178,10 +186,11 @@ def main() -> None:
             mark = "  (target < 0.2: " + ("met)" if t * 1e3 / batch < TARGET_MS else "MISSED)")
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}{mark}")
 
-    if (args.spqr / SPQR_FILES["features"]).is_file():
-        spqr_latency(args.spqr, args.repeat, tmp.name)
-    else:
-        print(f"\n(no model in SPQR's layout at {args.spqr}: its latency is not measured)")
+    for folder in args.spqr:
+        if (folder / SPQR_FILES["features"]).is_file():
+            spqr_latency(folder, args.repeat, tmp.name)
+        else:
+            print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
 
     images = frames_640(args.frames)
     metas = [{"frame_id": f"f{i}", "source": "bench", "camera": "upper"} for i in range(len(images))]

@@ -51,7 +51,9 @@ With ``detect.proposals: learned`` both recipes' full-frame detection uses the f
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
+import shutil
 import sys
 import tempfile
 import time
@@ -80,7 +82,7 @@ from pipeline.frames import iter_frames  # noqa: E402
 from pipeline.hard_negatives import frame_miner  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.labels import RefineConfig  # noqa: E402
-from pipeline.models import BallDetector, load_checkpoint, load_into_detector  # noqa: E402
+from pipeline.models import BallDetector, load_checkpoint, load_into_detector, load_proposer  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
@@ -265,12 +267,26 @@ def fold_data(params_path: Path, train_ids, frames, index, labels, groups) -> tu
     return table, PatchData.from_table(table, splits)
 
 
-def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frames, labels, out: Path):
+def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frames, labels, out: Path,
+                  cache: Path | None = None):
     """The proposer as stage ``proposer`` trains it, on the fold's training frames with the same
-    train / val frames as the patches (``proposer.splits`` of train and val; test is the fold's)."""
+    train / val frames as the patches (``proposer.splits`` of train and val; test is the fold's).
+    ``cache``: a folder where a proposer of the same settings, code and frames is reused (training
+    is deterministic: the same bytes would come out)."""
     params, train_config = proposer_config(params_path)
     split_of = dict(zip(table["frame_id"], data.splits))
     ids = sorted(split_of)
+    if cache is not None:
+        code = b"".join((ROOT / "pipeline" / f).read_bytes() for f in ("proposer.py", "training.py",
+                                                                      "models/proposer.py", "numerics.py"))
+        key = hashlib.sha256(repr((params, train_config, [(f, split_of[f]) for f in ids])).encode() + code)
+        cached = cache / f"proposer-{key.hexdigest()[:16]}.pt"
+        if cached.is_file():
+            return load_proposer(cached)[0]
+        proposer = fold_proposer(params_path, table, data, frames, labels, out)
+        cache.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out, cached)
+        return proposer
     frame_data = FrameData.from_frames(((f, frames[f]) for f in ids), frame_circles(labels),
                                        tuple(params.input_size))
     return train_proposer(frame_data, np.array([split_of[f] for f in ids]), params, train_config, out,
@@ -484,6 +500,8 @@ def main(argv=None) -> int:
     parser.add_argument("--published-only", action="store_true",
                         help="score the published model only (no training but the fold's proposer for detect)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--proposer-cache", type=Path, metavar="DIR",
+                        help="reuse each fold's proposer from this folder when its settings, code and frames match")
     args = parser.parse_args(argv)
     published = None
     if not args.no_published and (args.published / "feature_extractor_spqr.onnx").is_file():
@@ -537,7 +555,8 @@ def main(argv=None) -> int:
             generator = None
             if not args.no_detect:
                 t0 = time.perf_counter()
-                proposer = fold_proposer(params_path, table, data, frames, labels, Path(tmp) / f"fold{k}-proposer.pt")
+                proposer = fold_proposer(params_path, table, data, frames, labels, Path(tmp) / f"fold{k}-proposer.pt",
+                                         args.proposer_cache)
                 learned = LearnedProposals(proposer, detect_config.learned_scales, detect_config.max_candidates,
                                            ball_share)
                 classical = ClassicalProposals(detect_config.classical_scales, detect_config.max_candidates,

@@ -43,8 +43,8 @@ class Decoder(nn.Module):
 
 
 class GrayEncoderDecoder(nn.Module):
-    """Raw RGB patches -> their luma replicated to 3 channels (so the extractor keeps the RGB
-    input of the detector and its weights transfer unchanged) -> extractor -> decoder."""
+    """Raw RGB patches -> their luma (replicated to 3 channels for an RGB extractor, so it keeps the
+    detector's input and its weights transfer unchanged) -> extractor -> decoder."""
 
     def __init__(self, extractor: FeatureExtractor, out_channels: int):
         super().__init__()
@@ -52,4 +52,5 @@ class GrayEncoderDecoder(nn.Module):
         self.decoder = Decoder(extractor.config.channels[-1], out_channels)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.decoder(self.extractor(grayscale(images).expand(-1, 3, -1, -1)))
+        luma = grayscale(images)
+        return self.decoder(self.extractor(luma.expand(-1, self.extractor.config.in_channels, -1, -1)))
