@@ -276,6 +276,7 @@ stages:
       - pipeline/windows.py
     params:
       - maml
+      - pretext.model
     outs:
       - models/pretext/maml.pt
       - reports/maml/curves.png

@@ -14,7 +14,7 @@ simulate:            # the built-in demo data (a fresh clone has no robot logs)
 extract:
   input: data/sim/logs   # a log file or a folder of logs / videos / images: point this at your own
   every_nth: 20      # SimRobot's `log saveImages` rule: every 20th upper image + the lower after it
-  codec: png         # lossless codec of stored frames (png, webp, zstd); see README for the measurement
+  codec: png         # lossless codec of stored frames (png, webp, zstd); measured in docs/benchmarks.md
   level: 1
   workers: 0         # threads for decode/encode; 0 = one per CPU core
   shard_mb: 256
@@ -92,7 +92,7 @@ train:                   # the one training loop (pretext, fine-tuning)
 
 maml:                    # meta-learning over deployment conditions -> models/pretext/maml.pt
   init: random           # or a checkpoint, e.g. models/pretext/edge.pt (then add it to the stage's deps)
-  model: {}              # ModelConfig overrides for init random (norm group; batch = transductive batch statistics)
+  model: {}              # init random: ModelConfig overrides on top of pretext.model (BatchNorm: transductive batch statistics)
   conditions: auto       # auto: the condition metadata, else k-means on frame colour statistics; metadata / kmeans
   n_conditions: 4        # k of the k-means fallback
   holdout: [dusk]        # left out of meta-training: `adapt --condition dusk` shows adaptation to a new condition
@@ -131,7 +131,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   # A budget in optimizer steps, the same for every label fraction and initialisation; the last
   # epoch's weights (a small val split is a noisy judge of the best epoch).
   # The demo's budget fits its 15 minutes; real frames want more (the README's recipe: 1500).
-  # lr 0.006, 3x the pretext tasks': measured on benchmarks/real_frames.py (README).
+  # lr 0.006, 3x the pretext tasks': measured on benchmarks/real_frames.py (docs/experiments.md).
   train: {steps: 500, early_stopping: 0, keep: last, lr: 0.006}
 
 proposer:                # the network that proposes ball candidates on whole frames (detect.proposals: learned)

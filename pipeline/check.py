@@ -83,8 +83,10 @@ def check_file(params_path: str | Path) -> list[str]:
     except ParamsError:  # the section is not a mapping: reported above
         return problems
     known = {finetune.RANDOM, "maml", *tasks}
-    unknown = [i for i in config.inits if i not in known]
+    imported = Path(params_path).parent / "models" / "pretext"  # e.g. python -m pipeline import-spqr
+    unknown = [i for i in config.inits if i not in known and not (imported / f"{i}.pt").is_file()]
     if unknown and not pretext_problems:
         problems.append(f"finetune.inits: {unknown} are not initialisations this pipeline makes "
-                        f"(random, maml, or a name in pretext.tasks: {sorted(known)})")
+                        f"(random, maml, or a name in pretext.tasks: {sorted(known)}) nor checkpoints in "
+                        f"{imported} (python -m pipeline import-spqr --out {imported}/spqr.pt)")
     return problems

@@ -9,8 +9,7 @@ labelled ball beyond ``patches.max_overlap`` (the rule every negative follows), 
 ``per_frame`` strongest per frame, and cuts each window to the model's input as detection saw
 it. The model is then trained again from its initialisation, with the same budget, on the
 training patches plus every negative mined so far (bootstrapping, as Dalal and Triggs mined
-pedestrians): measured, continuing from the trained weights instead lost full-frame mAP to the
-second learning-rate schedule alone (README).
+pedestrians), not continued from the trained weights (docs/experiments.md).
 """
 
 from __future__ import annotations

@@ -194,7 +194,7 @@ def encode_compressed(rgb: np.ndarray, fmt: str = "jpeg", quality: int = 90) -> 
 
 
 # --- lossless codec of the frames store -------------------------------------------------------
-# Chosen by benchmarks/extract.py (see README): PNG at compression level 1 encodes a 640x480
+# Chosen by benchmarks/extract.py (docs/benchmarks.md): PNG at compression level 1 encodes a 640x480
 # frame in a few ms, is readable by every tool, and is about as small as WebP lossless, which
 # costs 10x more to encode.
 STORE_CODECS = ("png", "webp", "zstd")

@@ -189,10 +189,7 @@ def detect_frame(scorer, rgb: np.ndarray, windows: np.ndarray, config: DetectCon
     """The detections of one frame (see :func:`score_windows`). Then ``config.refine_passes``
     times: each detection's window re-cut around its circle at the trained scale (a proposal
     rarely frames the ball as training did) and scored again; a detection's circle and score
-    are the mean over its views, then threshold and NMS again. Measured on two demo-trained
-    models: the mean of two views gave RoboEireann AP@0.5 0.075 -> 0.104 and 0.089 -> 0.129
-    without losing demo mAP@0.70:0.95 (0.030 -> 0.031, 0.053 -> 0.064); the second view alone
-    swung that mAP from 0.071 to 0.011 between the two models."""
+    are the mean over its views, then threshold and NMS again (why the mean: docs/experiments.md)."""
     found = score_windows(scorer, rgb, windows, config)
     height, width = rgb.shape[:2]
     for views in range(1, config.refine_passes + 1):

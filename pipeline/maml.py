@@ -62,10 +62,18 @@ log = logging.getLogger(__name__)
 
 
 def load_config(params_path: str | Path, overrides: dict | None = None) -> MamlParams:
-    """The ``maml`` section of ``params_path`` (+ overrides, None = not given), checked."""
-    from pipeline.params import stage_config
+    """The ``maml`` section of ``params_path`` (+ overrides, None = not given), checked. Its
+    ``model`` overrides the study's model (``pretext.model``), so that meta-learning from random
+    starts from the detector every other initialisation has."""
+    from pipeline.params import load_section, stage_config
 
-    return stage_config(MamlParams, params_path, "maml", overrides)  # build ran validate()
+    params = stage_config(MamlParams, params_path, "maml", overrides)  # build ran validate()
+    try:
+        study_model = load_section(params_path, "pretext").get("model")
+    except ParamsError:  # not a mapping: the pretext stages report it
+        study_model = None
+    params.model = {**(study_model if isinstance(study_model, dict) else {}), **params.model}
+    return params
 
 
 def build_detector(params: MamlParams, patch_size: int) -> tuple[BallDetector, dict]:

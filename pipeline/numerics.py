@@ -4,10 +4,9 @@ the study trained on another.
 PyTorch picks kernels by the CPU it runs on, and each choice sums in its own order: ATen's
 vectorised kernels by the widest instruction set (AVX2, AVX-512), oneDNN's convolutions the same
 way, MKL's matrix products by processor and instruction set. Training turns those last-bit
-differences into other models, figures and coverage. Measured on short runs of each trained model
-on this machine: ATen's level changes every model, oneDNN's the proposer, MKL's the detector's
-heads and the triplet task, the thread count the proposer (``tests/test_numerics.py`` trains
-under another CPU's choices and compares the bytes).
+differences into other models, figures and coverage (which choice changes which model:
+docs/experiments.md; ``tests/test_numerics.py`` trains under another CPU's choices and compares
+the bytes).
 
 :func:`pin` fixes them before torch starts: AVX2 for ATen and oneDNN (the widest level that every
 x86-64 CPU of the last decade has), MKL's COMPATIBLE path (its one path that gives the same bits

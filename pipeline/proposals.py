@@ -20,8 +20,7 @@ Three generators behind one interface (``generator(rgb) -> (K, 3) float64 window
   of side ``2 r / ball_share x m`` for every m in ``classical_scales`` (multi-scale: the radius
   is an estimate), placed exactly as the patches stage places a positive around a ball.
   Without a field (no green found) the LoG blobs of the whole frame are used. At most
-  ``max_candidates`` windows per frame. Ranking by dark pixels at a blob's centre instead put
-  the carpet's dark speckles first on real frames and missed 80 % of the RoboEireann balls.
+  ``max_candidates`` windows per frame (other rankings tried: docs/experiments.md).
 * ``sliding``: a dense multi-scale grid, window sides ``sliding_scales`` x frame height, step
   ``sliding_stride`` x side, the last row / column aligned to the frame edge. No cap (a cap
   would drop the bottom of the image); this is the recall baseline, slow by construction.

@@ -432,7 +432,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     if len(train) == 0 or len(val) == 0:
         raise PipelineError(f"training needs data in both splits; got {len(train)} train, {len(val)} val")
     train, val = train.to(device), val.to(device)
-    model.to(device, memory_format=torch.channels_last)  # the batches' layout; faster on a CPU (README)
+    model.to(device, memory_format=torch.channels_last)  # the batches' layout; faster on a CPU (docs/experiments.md)
 
     # The budget and the optimization.
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))

@@ -93,3 +93,11 @@ def test_check_params_heads_the_dag():
     for name, stage in stages.items():
         body = stage.get("do", stage)
         assert "reports/params/check.json" in body["deps"], name
+
+
+def test_an_imported_checkpoint_in_models_pretext_is_a_valid_init(tmp_path):
+    path = _edited(tmp_path, lambda d: d["finetune"].__setitem__("inits", ["random", "spqr"]))
+    assert any(p.startswith("finetune.inits: ['spqr']") and "import-spqr" in p for p in check_file(path))
+    (tmp_path / "models" / "pretext").mkdir(parents=True)
+    (tmp_path / "models" / "pretext" / "spqr.pt").write_bytes(b"")
+    assert check_file(path) == []

@@ -42,7 +42,7 @@ from pipeline.labelers.base import Detection
 class ClassicalConfig:
     min_ball_radius: float = 3.0
     max_ball_radius: float = 100.0  # a ball at a NAO's feet in the lower camera: r up to ~90 px at 640x480
-    score_threshold: float = 0.65  # version 3's sweep: RoboEireann and demo F1 up, demo recall kept
+    score_threshold: float = 0.65  # from a sweep on real and demo frames (docs/experiments.md)
     min_scored_radius: float = 6.0  # refined circles smaller than this (px) are too ambiguous to score
     min_ball_brightness: float = 1.6  # the ball's white (p92 of the disc) relative to the field median
     min_inner_dark: float = 0.05  # dark-patch share of the inner 0.6 r disc (patches enclosed, not on the rim)

@@ -46,19 +46,8 @@ only the order of floating-point operations differs):
   way), on a quarter of the elements.
 * ``pipeline.training.make_optimizer`` uses the fused AdamW (one kernel for all tensors).
 
-Against the same layers as a plain NCHW nn.Sequential with the same GroupNorm and torch's
-default AdamW (2-core CPU, 2 threads, batches 64-512, the detector and the three pretext
-models; the table is in the benchmark's docstring): 2.15-3.43x (geometric means 2.61x and
-2.52x in two runs) with the fused kernels, 1.41-1.97x (1.60x) without them.
-
-Tried and not kept: fusing depthwise and pointwise into one dense 3x3 conv (slower for every
-layer but the 3-channel first one); a depthwise conv with a hand-written backward (input
-gradient as the flipped-kernel conv: ~1%); GroupNorm statistics from per-sample Gram matrices
-fused into the pointwise matmul (slower at 32 channels); a max pool from four strided views
-(backward 2x slower); sub-pixel convs for the decoders' transposed convs, NCHW decoders, a
-padded 8->3 output conv (all slower); the 1x1 conv as ``F.linear`` over the NHWC rows (slower);
-glibc malloc thresholds (helped both sides alike); torch.compile (51 s to compile, then slower
-than eager on this CPU); splitting the batch over threads that each run one core (~15%).
+The speed-up over plain layers: docs/benchmarks.md (``benchmarks/train_throughput.py``); what was
+tried and not kept: docs/experiments.md.
 """
 
 from __future__ import annotations
