@@ -50,7 +50,7 @@ import torch  # noqa: E402
 
 from pipeline.detect import detect_frames  # noqa: E402
 from pipeline.inference import OnnxScorer  # noqa: E402
-from pipeline.export import load_detector, onnx_bytes  # noqa: E402
+from pipeline.export import load_detector, onnx_bytes, proposer_onnx_bytes  # noqa: E402
 from pipeline.models import BallDetector, BallProposer, load_proposer  # noqa: E402
 from pipeline.models.detector import fold_batchnorm  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
@@ -78,6 +78,36 @@ def best_per_call(run, calls: int, repeat: int) -> float:
             run()
         best = min(best, (time.perf_counter() - start) / calls)
     return best
+
+
+def multiply_adds(model: str | Path | bytes, shape: tuple[int, ...]) -> int:
+    """Multiply-adds of one pass of an ONNX graph on an input of ``shape`` (batch 1), counted from
+    the graph's Conv, ConvTranspose, Gemm and MatMul nodes with their inferred shapes."""
+    import onnx
+    from onnx import shape_inference
+
+    graph_model = onnx.load_from_string(model) if isinstance(model, bytes) else onnx.load(str(model))
+    graph_model.graph.input[0].type.tensor_type.shape.Clear()
+    for d in shape:
+        graph_model.graph.input[0].type.tensor_type.shape.dim.add().dim_value = d
+    inferred = shape_inference.infer_shapes(graph_model, data_prop=True).graph  # GroupNorm reshapes by Shape ops
+    dims = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+            for v in [*inferred.value_info, *inferred.input, *inferred.output]}
+    dims.update({i.name: list(i.dims) for i in inferred.initializer})
+    total = 0
+    for node in inferred.node:
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+        if node.op_type == "Conv":
+            w = dims[node.input[1]]
+            total += int(np.prod(dims[node.output[0]])) * int(np.prod(w[1:]))
+        elif node.op_type == "ConvTranspose":
+            w = dims[node.input[1]]
+            total += int(np.prod(dims[node.input[0]])) * int(np.prod(w[1:]))
+        elif node.op_type in ("Gemm", "MatMul"):
+            a, out = dims[node.input[0]], dims[node.output[0]]
+            k = a[0] if attrs.get("transA", 0) else a[-1]
+            total += int(np.prod(out)) * k
+    return total
 
 
 def session(path: str, level) -> ort.InferenceSession:
@@ -191,6 +221,16 @@ def main() -> None:
             spqr_latency(folder, args.repeat, tmp.name)
         else:
             print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
+
+    patch_macs = multiply_adds(Path(model).read_bytes(), (1, detector.config.in_channels, size, size))
+    width, height = load_proposer(args.proposer)[0].config.input_size if Path(args.proposer).is_file() else (320, 240)
+    proposer_bytes = proposer_onnx_bytes(load_proposer(args.proposer)[0] if Path(args.proposer).is_file()
+                                         else BallProposer().eval())
+    proposer_macs = multiply_adds(proposer_bytes, (1, 3, height, width))
+    windows = DetectConfig().max_candidates
+    print(f"\nmultiply-adds (from the ONNX graphs): the patch model {patch_macs / 1e6:.2f} M a patch; the proposer "
+          f"{proposer_macs / 1e6:.1f} M a frame ({width}x{height}); the learned detect path with {windows} windows "
+          f"{(windows * patch_macs + proposer_macs) / 1e6:.0f} M a frame (before re-centred views)")
 
     images = frames_640(args.frames)
     metas = [{"frame_id": f"f{i}", "source": "bench", "camera": "upper"} for i in range(len(images))]
