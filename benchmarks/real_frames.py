@@ -80,6 +80,7 @@ from pipeline.detect import detect_frames  # noqa: E402
 from pipeline.frame_eval import FrameTruth, frame_ap, frame_outcomes  # noqa: E402
 from pipeline.frames import iter_frames  # noqa: E402
 from pipeline.hard_negatives import frame_miner  # noqa: E402
+from pipeline.import_spqr import import_spqr  # noqa: E402
 from pipeline.inference import TorchScorer  # noqa: E402
 from pipeline.labels import RefineConfig  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector, load_proposer  # noqa: E402
@@ -94,7 +95,6 @@ from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
 from pipeline.spqr import SpqrModel, SpqrScorer  # noqa: E402
-from pipeline.targets import import_spqr  # noqa: E402
 from pipeline.training import FrameData, PatchData  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

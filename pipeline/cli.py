@@ -292,7 +292,7 @@ def _export(args: argparse.Namespace) -> None:
 
 def _import_spqr(args: argparse.Namespace) -> None:
     from pipeline.models import count_parameters
-    from pipeline.targets import import_spqr
+    from pipeline.import_spqr import import_spqr
 
     out = Path(args.out)
     detector = import_spqr(Path(args.model), out)

@@ -225,16 +225,3 @@ def read_spqr_folder(folder: str | Path, tolerance: float = 1e-3) -> BallDetecto
                                  "(another layer order or pool placement?)")
     return detector.eval()
 
-
-def import_spqr(folder: str | Path, out: str | Path) -> BallDetector:
-    """A model in SPQR's three-file layout as an initialisation checkpoint (kind ``spqr``, the
-    detector with both heads) at ``out``: ``finetune.inits: [spqr]`` then fine-tunes from it."""
-    from pipeline.checkpoints import save_checkpoint
-    from pipeline.labelers.base import file_hash
-    from pipeline.models import split_state
-
-    detector = read_spqr_folder(folder)
-    extractor, heads = split_state(detector)
-    save_checkpoint(out, kind="spqr", extractor_state=extractor, heads_state=heads, config=detector.config,
-                    extra={"source": str(folder), "source_hash": file_hash(Path(folder))})
-    return detector

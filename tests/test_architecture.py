@@ -28,7 +28,7 @@ PACKAGE = ROOT / "pipeline"
 # that every command reaches one of them.
 STAGES = {"pipeline.extract", "pipeline.prelabel", "pipeline.patches", "pipeline.refine", "pipeline.split",
           "pipeline.pretrain", "pipeline.maml", "pipeline.finetune", "pipeline.evaluate", "pipeline.report",
-          "pipeline.proposer", "pipeline.export", "pipeline.detect", "pipeline.simulate"}
+          "pipeline.proposer", "pipeline.export", "pipeline.detect", "pipeline.simulate", "pipeline.import_spqr"}
 # Above the stages: the command line and check-params, which checks every section with the config
 # class of the stage that reads it.
 CLI_LAYER = {"pipeline.__main__", "pipeline.cli", "pipeline.check"}

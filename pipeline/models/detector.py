@@ -208,9 +208,10 @@ class FeatureExtractor(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig()
         c1, c2, c3 = config.channels
+        # The residual layers are made first: the order in which the seeded initialisation draws them.
+        residual = [SeparableConv(config, c3, c3, residual=True) for _ in range(config.backbone_layers)]
         layers = [SeparableConv(config, config.in_channels, c1), SeparableConv(config, c1, c2),
-                  SeparableConv(config, c2, c3),
-                  *(SeparableConv(config, c3, c3, residual=True) for _ in range(config.backbone_layers))]
+                  SeparableConv(config, c2, c3), *residual]
         stages, start = [], 0
         for end in config.pool_after:  # each stage: its layers, then a pool
             stage = layers[start:end]
