@@ -226,7 +226,8 @@ def robot_contract(detector: BallDetector, problems: list[str]) -> list[str]:
     lines = ["## On the robot", ""]
     if problems:
         return lines + ["No robot files: this model is not one the robots' engines run (" + "; ".join(problems)
-                        + "). Train it with `pretext.model: {input: grey, norm: batch}` (params.yaml).", ""]
+                        + "). Train it with `pretext.model: {input: grey, norm: batch, xyr_output: linear}` (params.yaml; "
+                        "a linear x, y, r is exact in CompiledNN, whose sigmoid is approximate).", ""]
     s = detector.config.patch_size
     t = spqr.THRESHOLDS
     return lines + [
