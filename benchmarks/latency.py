@@ -222,11 +222,14 @@ def main() -> None:
         else:
             print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
 
+    if Path(args.proposer).is_file():
+        proposer, origin = load_proposer(args.proposer)[0], args.proposer
+    else:
+        torch.manual_seed(0)
+        proposer, origin = BallProposer().eval(), "a randomly initialised proposer"
     patch_macs = multiply_adds(Path(model).read_bytes(), (1, detector.config.in_channels, size, size))
-    width, height = load_proposer(args.proposer)[0].config.input_size if Path(args.proposer).is_file() else (320, 240)
-    proposer_bytes = proposer_onnx_bytes(load_proposer(args.proposer)[0] if Path(args.proposer).is_file()
-                                         else BallProposer().eval())
-    proposer_macs = multiply_adds(proposer_bytes, (1, 3, height, width))
+    width, height = proposer.config.input_size
+    proposer_macs = multiply_adds(proposer_onnx_bytes(proposer), (1, 3, height, width))
     windows = DetectConfig().max_candidates
     print(f"\nmultiply-adds (from the ONNX graphs): the patch model {patch_macs / 1e6:.2f} M a patch; the proposer "
           f"{proposer_macs / 1e6:.1f} M a frame ({width}x{height}); the learned detect path with {windows} windows "
@@ -237,11 +240,6 @@ def main() -> None:
     scorer = OnnxScorer(model, threads=1)
     print(f"\nfull-frame detect on {len(images)} simulated 640x480 frames, ONNX Runtime, 1 thread "
           "(candidates + crops + model + NMS; frames already decoded)")
-    if Path(args.proposer).is_file():
-        proposer, origin = load_proposer(args.proposer)[0], args.proposer
-    else:
-        torch.manual_seed(0)
-        proposer, origin = BallProposer().eval(), "a randomly initialised proposer"
     print(f"(learned: {origin})")
     print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
           f"{'share':>6}")

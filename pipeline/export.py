@@ -416,8 +416,9 @@ def model_card(checkpoint: Path, results: dict, detector: BallDetector, onnx_pat
     if torchscript is not None:
         lines += ["", f"TorchScript: `torch.jit.load('{torchscript}')(patch)` -> (ball_prob, xyr), same contract."]
     if robot is not None:
-        lines += ["", *robot_contract(detector, targets.robot_problems(cfg))]
-        if not targets.robot_problems(cfg):
+        problems = targets.robot_problems(cfg)
+        lines += ["", *robot_contract(detector, problems)]
+        if not problems:
             lines += [f"The files are in `{robot}/`; ONNX Runtime runs them as `BallPerceptorOnnx` does and matched "
                       "PyTorch at export (`tests/test_targets.py` checks both files in ONNX Runtime and in "
                       "CompiledNN on real patches)."]

@@ -57,7 +57,7 @@ class OnnxScorer:
         if self.grey and patches.shape[-1] == 3:
             from pipeline.spqr import grey
 
-            patches = np.stack([grey(p) for p in patches])[..., None]
+            patches = grey(patches)[..., None]
         x = np.ascontiguousarray(patches.transpose(0, 3, 1, 2), np.float32)
         prob, xyr = self.session.run(["ball_prob", "xyr"], {"patch": x})
         return prob, xyr

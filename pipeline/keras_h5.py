@@ -221,8 +221,8 @@ def from_onnx(trunk: str | Path, heads: list[str | Path], name: str = "model", c
     """One Keras model of a chain of ONNX graphs: ``trunk`` (image in, features out) feeding each
     of ``heads`` (features in, one output each), such as SPQR's three files. Reads the operators
     such models are made of (Conv, Relu, MaxPool, Add, Reshape to flat, Gemm, Sigmoid, and Mul /
-    Add by a per-channel constant: an input normalisation, a rescaled output) and refuses any other; a Sigmoid's input is clipped to +-``clip_logits`` first (see
-    :meth:`KerasGraph.activation`). Returns the graph and its outputs, in the order of ``heads``."""
+    Add by a per-channel constant: an input normalisation, a rescaled output) and refuses any
+    other; a Sigmoid's input is clipped to +-``clip_logits`` first (see :meth:`KerasGraph.activation`). Returns the graph and its outputs, in the order of ``heads``."""
     import onnx
     from onnx import numpy_helper
 

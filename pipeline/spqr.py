@@ -34,8 +34,12 @@ def window_side(radius: float) -> int:
 
 
 def grey(rgb: np.ndarray) -> np.ndarray:
-    """The camera's Y channel from an RGB frame (full-range BT.601, as B-Human's YUV)."""
-    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    """The camera's Y channel (full-range BT.601, as B-Human's YUV) of an RGB frame [H, W, 3] or a
+    stack of them [..., H, W, 3]; anything without a trailing 3-channel axis is taken as grey already."""
+    if rgb.ndim < 3 or rgb.shape[-1] != 3:
+        return rgb
+    flat = np.ascontiguousarray(rgb).reshape(-1, rgb.shape[-2], 3)  # one OpenCV call for a whole stack
+    return cv2.cvtColor(flat, cv2.COLOR_RGB2GRAY).reshape(rgb.shape[:-1])
 
 
 def _steps(start: int, side: int, size: int, limit: int) -> tuple[np.ndarray, int]:
@@ -127,6 +131,6 @@ class SpqrScorer:
         patches = np.asarray(patches)
         if patches.ndim != 4 or patches.shape[1:3] != (PATCH, PATCH):
             raise ValueError(f"SPQR's layout takes {PATCH} x {PATCH} patches, got {patches.shape}")
-        grey_patches = np.stack([grey(p) for p in patches]) if patches.shape[-1] == 3 else patches[..., 0]
+        grey_patches = grey(patches) if patches.shape[-1] == 3 else patches[..., 0]
         prob, xyr = self.model(grey_patches[:, None].astype(np.float32))
         return prob.astype(np.float32), (xyr / PATCH).astype(np.float32)

@@ -9,7 +9,7 @@ not where the pools go; ``pool_after`` says which layers each is behind:
                 stage 3 @ 8x8 6 residual: the cheap stem at full resolution, two resolutions
                 for the backbone;
     (1, 2, 3), SPQR's deployed files: a pool behind each of conv1..conv3, the nine residual
-                layers at 4x4 (a third of the multiply-adds).
+                layers at 4x4 (a sixth of the extractor's multiply-adds).
 
 Each layer is a 3x3 depthwise conv then a 1x1 pointwise conv, both without bias, then a
 normalisation layer (whose affine shift plays the bias's part) and ReLU; the residual layers add
@@ -187,11 +187,6 @@ class SeparableConv(nn.Module):
         self.after_relu = residual and config.residual_after_relu
         self.act = act
 
-    @property
-    def ends_in_relu(self) -> bool:
-        """Whether the ReLU is the layer's last operation (then it may move behind a max pool)."""
-        return not self.after_relu
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.norm(self.pointwise(self.depthwise(x)))
         if self.after_relu:
@@ -215,7 +210,7 @@ class FeatureExtractor(nn.Module):
         stages, start = [], 0
         for end in config.pool_after:  # each stage: its layers, then a pool
             stage = layers[start:end]
-            deferred = bool(stage) and stage[-1].ends_in_relu
+            deferred = bool(stage) and not stage[-1].after_relu  # its ReLU comes last
             if deferred:
                 stage[-1].act = False  # ReLU after the pool: relu(maxpool(x)) == maxpool(relu(x))
             stages.append(nn.Sequential(*stage, nn.MaxPool2d(2), *([nn.ReLU(inplace=True)] if deferred else [])))
