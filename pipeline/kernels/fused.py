@@ -1,12 +1,13 @@
-"""The fused kernels themselves: building the extension and the two differentiable functions, one
-separable layer (``pipeline.models.detector.SeparableConv``) and the pretext tasks' decoder
-(``pipeline.pretext.common.Decoder``).
+"""The fused kernels themselves: building the extension and the differentiable functions: one
+separable layer (``pipeline.models.detector.SeparableConv``, with GroupNorm or BatchNorm) and the
+pretext tasks' decoder (``pipeline.pretext.common.Decoder``).
 
 The PyTorch layer runs four to six kernels over tiny per-sample maps (16x16x32 floats = 32 KB),
 so on the CPU it is dominated by memory passes and per-call overhead. The C++ extension in
 ``csrc/separable.cpp`` runs depthwise 3x3 -> pointwise 1x1 -> GroupNorm -> residual -> ReLU per
 sample on cache-resident data, forward and backward, and computes the same function (only the
-order of floating-point operations differs). ``csrc/decoder.cpp`` runs the whole decoder (three
+order of floating-point operations differs); with BatchNorm it takes two passes over the batch
+each way (the statistics are the batch's). ``csrc/decoder.cpp`` runs the whole decoder (three
 stride-2 transposed convs with ReLU, then a 3x3 conv) per sample the same way. Weight gradients
 are deterministic: bit-identical between runs and for any thread count (fixed chunks of samples,
 summed in order).
@@ -229,6 +230,81 @@ def separable_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise
         raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.kernels.fused)")
     return _SeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm_weight, norm_bias, int(groups),
                                     float(eps), bool(residual), bool(act))
+
+
+class _BatchNormSeparableFunction(torch.autograd.Function):
+    """Autograd wrapper of the BatchNorm layer; backward is once-differentiable. ``stats`` gets the
+    batch's (mean, biased variance) in training, for the caller's running statistics."""
+
+    @staticmethod
+    def forward(ctx, x, wd, wp, gamma, beta, running_mean, running_var, eps, residual, act, training, stats):
+        y, z, mean, rstd, var = _state["module"].bn_forward(x, wd, wp, gamma, beta, running_mean, running_var, eps,
+                                                            residual, act, training)
+        if training:
+            stats.extend((mean, var))
+        if any(ctx.needs_input_grad[:5]):
+            ctx.save_for_backward(x, z, mean, rstd, wd, wp, gamma, beta)
+            ctx.cfg = (residual, act, training)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        x, z, mean, rstd, wd, wp, gamma, beta = ctx.saved_tensors
+        residual, act, training = ctx.cfg
+        dy = dy.contiguous(memory_format=torch.channels_last)
+        if dy.dtype != torch.float32:
+            dy = dy.float()
+        needs = ctx.needs_input_grad
+        dx, dwd, dwp, dgamma, dbeta = _state["module"].bn_backward(dy, x, z, mean, rstd, wd, wp, gamma, beta, residual,
+                                                                   act, training, needs[0])
+        if dwp.shape != wp.shape:
+            dwp = dwp.view_as(wp)
+        return (dx if needs[0] else None, dwd if needs[1] else None, dwp if needs[2] else None,
+                dgamma if needs[3] else None, dbeta if needs[4] else None, *([None] * 7))
+
+
+def separable_batchnorm_forward(x: torch.Tensor, depthwise_weight: torch.Tensor, pointwise_weight: torch.Tensor,
+                                norm: torch.nn.BatchNorm2d, residual: bool, act: bool) -> torch.Tensor:
+    """relu?(norm(pointwise(depthwise(x))) (+ x)) with the fused kernel, differentiable, as
+    ``norm`` computes it: in training the batch's statistics, and ``norm``'s running statistics
+    updated as PyTorch updates them; in eval its running statistics. Input as
+    :func:`separable_forward`'s."""
+    _check_input(x)
+    for t, name in ((depthwise_weight, "depthwise_weight"), (pointwise_weight, "pointwise_weight"),
+                    (norm.weight, "norm.weight"), (norm.bias, "norm.bias")):
+        _check(t, name)
+    cin, cout = x.shape[1], pointwise_weight.shape[0]
+    if tuple(depthwise_weight.shape) != (cin, 1, 3, 3):
+        raise ValueError(f"depthwise_weight: expected shape {(cin, 1, 3, 3)}, got {tuple(depthwise_weight.shape)}")
+    if tuple(pointwise_weight.shape) not in ((cout, cin, 1, 1), (cout, cin)):
+        raise ValueError(f"pointwise_weight: expected shape {(cout, cin, 1, 1)}, got {tuple(pointwise_weight.shape)}")
+    if norm.num_features != cout or not norm.affine or not norm.track_running_stats:
+        raise ValueError(f"norm: expected an affine BatchNorm2d({cout}) with running statistics")
+    if residual and cin != cout:
+        raise ValueError("residual: needs as many input as output channels")
+    training = norm.training
+    if training and x.shape[0] * x.shape[2] * x.shape[3] < 2:
+        raise ValueError(f"BatchNorm needs more than one value per channel when training, got input {tuple(x.shape)}")
+    if load() is None:
+        raise RuntimeError("fused separable kernel unavailable (see the warning logged by pipeline.kernels.fused)")
+    stats: list[torch.Tensor] = []
+    y = _BatchNormSeparableFunction.apply(x, depthwise_weight, pointwise_weight, norm.weight, norm.bias,
+                                          norm.running_mean, norm.running_var, float(norm.eps), bool(residual),
+                                          bool(act), training, stats)
+    if training:
+        _update_running_statistics(norm, *stats, count=x.shape[0] * x.shape[2] * x.shape[3])
+    return y
+
+
+@torch.no_grad()
+def _update_running_statistics(norm: torch.nn.BatchNorm2d, mean: torch.Tensor, var: torch.Tensor, count: int) -> None:
+    """PyTorch's BatchNorm update: momentum (or the cumulative average where it is None) on the
+    mean and the unbiased variance."""
+    norm.num_batches_tracked.add_(1)
+    momentum = norm.momentum if norm.momentum is not None else 1.0 / float(norm.num_batches_tracked)
+    norm.running_mean.mul_(1 - momentum).add_(mean, alpha=momentum)
+    norm.running_var.mul_(1 - momentum).add_(var * (count / (count - 1)), alpha=momentum)
 
 
 class _DecoderFunction(torch.autograd.Function):

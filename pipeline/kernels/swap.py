@@ -19,15 +19,29 @@ def _fusable(x: torch.Tensor) -> bool:
             and x.is_contiguous(memory_format=torch.channels_last))
 
 
+def _kernel_computes(layer: SeparableConv) -> str | None:
+    """Why the fused kernel cannot compute ``layer``, or None: it takes GroupNorm and BatchNorm
+    (affine, running statistics) layers whose residual comes before the ReLU."""
+    norm = layer.norm
+    if layer.after_relu:
+        return "a residual added after the ReLU"
+    if isinstance(norm, nn.GroupNorm) and norm.affine:
+        return None
+    if isinstance(norm, nn.BatchNorm2d) and norm.affine and norm.track_running_stats:
+        return None
+    return f"normalisation {type(norm).__name__}"
+
+
 class FusedSeparableConv(nn.Module):
-    """A GroupNorm ``SeparableConv``'s function through the fused kernel, on the layer's own
-    parameter modules (the same names, so ``state_dict`` and the optimizer see no difference).
-    Input the kernel does not take runs through the original layer."""
+    """A ``SeparableConv``'s function through the fused kernel, on the layer's own parameter modules
+    (the same names, so ``state_dict`` and the optimizer see no difference). Input the kernel does
+    not take runs through the original layer."""
 
     def __init__(self, layer: SeparableConv):
         super().__init__()
-        if not isinstance(layer.norm, nn.GroupNorm):
-            raise ValueError(f"the fused kernel computes GroupNorm layers, not {type(layer.norm).__name__}")
+        reason = _kernel_computes(layer)
+        if reason:
+            raise ValueError(f"the fused kernel does not compute this layer: {reason}")
         self.depthwise, self.pointwise, self.norm = layer.depthwise, layer.pointwise, layer.norm
         self.original = (layer,)  # a tuple: not registered as a submodule (its parameters are ours)
 
@@ -35,6 +49,9 @@ class FusedSeparableConv(nn.Module):
         layer = self.original[0]
         if not _fusable(x):
             return layer(x)
+        if isinstance(self.norm, nn.BatchNorm2d):
+            return fused.separable_batchnorm_forward(x, self.depthwise.weight, self.pointwise.weight, self.norm,
+                                                     layer.residual, layer.act)
         return fused.separable_forward(x, self.depthwise.weight, self.pointwise.weight, self.norm.weight,
                                        self.norm.bias, self.norm.num_groups, self.norm.eps, layer.residual,
                                        layer.act)
@@ -56,7 +73,7 @@ class FusedDecoder(nn.Module):
 
 
 def _twin(module: nn.Module) -> nn.Module | None:
-    if isinstance(module, SeparableConv) and isinstance(module.norm, nn.GroupNorm):
+    if isinstance(module, SeparableConv) and _kernel_computes(module) is None:
         return FusedSeparableConv(module)
     if isinstance(module, Decoder):
         return FusedDecoder(module)
@@ -65,7 +82,7 @@ def _twin(module: nn.Module) -> nn.Module | None:
 
 @contextlib.contextmanager
 def fused_layers(model: nn.Module, enabled: bool = True) -> Iterator[bool]:
-    """Inside the block, ``model``'s GroupNorm separable layers and pretext decoders are their fused
+    """Inside the block, ``model``'s separable layers (GroupNorm, BatchNorm) and pretext decoders are their fused
     twins (same function and gradients; only the order of float operations differs). Yields
     whether they are: False when ``enabled`` is off or the kernels cannot be built here, and the
     model is left as it is. The original layers are back in place afterwards, whatever happened."""

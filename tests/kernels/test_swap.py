@@ -90,13 +90,29 @@ def test_off_or_unbuildable_leaves_the_model_alone(monkeypatch):
         assert not on and list(model.modules()) == before
 
 
-def test_batchnorm_layers_keep_their_pytorch_path(fused_ext):
-    model = _model(norm="batch")
+def test_batchnorm_layers_are_twins_that_train_as_pytorch_does(fused_ext):
+    """Training mode: the batch's statistics, and the running statistics updated as PyTorch does."""
+    model, reference = _model(norm="batch").train(), _model(norm="batch").train()
     with fused_layers(model):
-        assert not any(isinstance(m, FusedSeparableConv) for m in model.modules())
-        assert any(isinstance(m, FusedDecoder) for m in model.modules())
-    with pytest.raises(ValueError, match="GroupNorm"):
-        FusedSeparableConv(next(m for m in model.modules() if isinstance(m, SeparableConv)))
+        assert sum(isinstance(m, FusedSeparableConv) for m in model.modules()) == 12
+        model(_images(6)).square().mean().backward()
+    reference(_images(6)).square().mean().backward()
+    for (name, p), q in zip(model.named_parameters(), reference.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-3, atol=1e-4, msg=lambda m, name=name: f"{name}: {m}")
+    for (name, b), c in zip(model.named_buffers(), reference.buffers()):
+        torch.testing.assert_close(b, c, rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def test_layers_the_kernel_does_not_compute_keep_their_pytorch_path(fused_ext):
+    """No normalisation, or the residual after the ReLU (SPQR's layout)."""
+    for config, fused_count in ((ModelConfig(norm="none"), 0), (ModelConfig(residual_after_relu=True), 3)):
+        model = BallDetector(config)
+        with fused_layers(model):
+            kept = [m for m in model.modules() if isinstance(m, SeparableConv)]
+            assert sum(isinstance(m, FusedSeparableConv) for m in model.modules()) == fused_count
+            assert len(kept) == 12 - fused_count
+        with pytest.raises(ValueError, match="does not compute"):
+            FusedSeparableConv(next(m for m in kept if m.residual))
 
 
 def test_a_twin_computes_its_layer(fused_ext):

@@ -514,6 +514,29 @@ void backward_dz(const float* __restrict g, const float* __restrict z, const flo
 }
 
 // ---------------------------------------------------------------------------------------------
+// The backward from dz (the gradient of the pre-norm values) on, one sample, whatever the norm:
+// dW_pointwise += d^T dz, dd = dz W, dW_depthwise += dd * x, dx = depthwise(dd, flipped taps) (+ g
+// for a residual layer). The depthwise output d is recomputed from x.
+template <int CT, int NT>
+void backward_from_dz(const float* x, const float* dz, const float* g, const float* wdT, const float* wdTf,
+                      const float* wp, float* dx, float* gwpT, float* gwdT, float* dbuf, float* ddbuf, float* tmp,
+                      int H, int W, int Crt, int Nrt, bool residual) {
+  const int C = CT > 0 ? CT : Crt;
+  const int N = NT > 0 ? NT : Nrt;
+  const int P = H * W;
+  depthwise<CT>(x, wdT, dbuf, H, W, C);
+  gemm_at<NT>(dbuf, C, dz, P, gwpT, N, tmp);
+  gemm_rows<CT>(dz, P, N, wp, ddbuf, C);  // dd[p][c] = sum_o dz[p][o] * wp[o][c]
+  depthwise_wgrad<CT>(x, ddbuf, gwdT, H, W, C);
+  if (dx) {
+    depthwise<CT>(ddbuf, wdTf, dx, H, W, C);
+    if (residual) {
+      for (int64_t i = 0; i < (int64_t)P * C; ++i) dx[i] += g[i];
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Forward, one sample.
 template <int CT, int NT>
 void forward_sample(const float* x, const float* wdT, const float* wpT, const float* gamma, const float* beta,
@@ -593,16 +616,7 @@ void backward_sample(const float* dy, const float* x, const float* z, const floa
     }
   }
   backward_dz<NT>(g, z, sg, cb, cc, dzbuf, P, N);
-  depthwise<CT>(x, wdT, dbuf, H, W, C);
-  gemm_at<NT>(dbuf, C, dzbuf, P, gwpT, N, tmp);
-  gemm_rows<CT>(dzbuf, P, N, wp, ddbuf, C);  // dd[p][c] = sum_o dz[p][o] * wp[o][c]
-  depthwise_wgrad<CT>(x, ddbuf, gwdT, H, W, C);
-  if (dx) {
-    depthwise<CT>(ddbuf, wdTf, dx, H, W, C);
-    if (residual) {
-      for (int64_t i = 0; i < (int64_t)P * C; ++i) dx[i] += g[i];
-    }
-  }
+  backward_from_dz<CT, NT>(x, dzbuf, g, wdT, wdTf, wp, dx, gwpT, gwdT, dbuf, ddbuf, tmp, H, W, C, N, residual);
 }
 
 template <int CT, int NT>
@@ -628,6 +642,138 @@ void backward_impl(const float* dy, const float* x, const float* z, const float*
                                 wp, gamma, beta, dx ? dx + b * P * C : nullptr, gwpT, gwdT, ggamma, gbeta,
                                 gbuf.data(), dzbuf.data(), dbuf.data(), ddbuf.data(), sm, sm + N, sm + 2 * N,
                                 sm + 3 * N, sm + 4 * N, sm + 5 * N, sm + 6 * N, tmp.data(), H, W, C, N, G, residual, act);
+      }
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// The BatchNorm layer: per-channel statistics over the whole batch (training) or given ones (the
+// running statistics, eval), so forward and backward each take two passes over the batch. The
+// per-sample partial sums of a pass are added in sample order on one thread (in double): the
+// result does not depend on the thread count. GroupNorm's helpers serve with one channel a group.
+
+// s[o] = sum_p z[p][o] (centre null) or sum_p (z[p][o] - centre[o])^2, pixels in order.
+template <int NT>
+void channel_sums(const float* __restrict z, int P, int Nrt, const float* __restrict centre, float* __restrict s) {
+  const int N = NT > 0 ? NT : Nrt;
+  for (int o = 0; o < N; ++o) s[o] = 0.f;
+  for (int p = 0; p < P; ++p) {
+    const float* zr = z + (int64_t)p * N;
+    if (centre) {
+      for (int o = 0; o < N; ++o) {
+        const float d = zr[o] - centre[o];
+        s[o] = std::fma(d, d, s[o]);
+      }
+    } else {
+      for (int o = 0; o < N; ++o) s[o] += zr[o];
+    }
+  }
+}
+
+// total[o] = sum_b part[b][o], samples in order.
+void sum_samples(const float* part, int64_t B, int N, double* total) {
+  for (int o = 0; o < N; ++o) total[o] = 0.0;
+  for (int64_t b = 0; b < B; ++b)
+    for (int o = 0; o < N; ++o) total[o] += part[b * N + o];
+}
+
+template <int CT, int NT>
+void bn_forward_impl(const float* x, const float* wdT, const float* wpT, const float* gamma, const float* beta,
+                     float* y, float* z, float* mean, float* rstd, float* var, int64_t B, int H, int W, int C, int N,
+                     float eps, bool residual, bool act, bool training) {
+  const int64_t P = (int64_t)H * W;
+  std::vector<float> part(training ? B * N : 0);
+  std::vector<double> total(N);
+  at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    std::vector<float> dbuf(P * C);
+    for (int64_t b = b0; b < b1; ++b) {
+      depthwise<CT>(x + b * P * C, wdT, dbuf.data(), H, W, C);
+      gemm_rows<NT>(dbuf.data(), (int)P, C, wpT, z + b * P * N, N);
+      if (training) channel_sums<NT>(z + b * P * N, (int)P, N, nullptr, part.data() + b * N);
+    }
+  });
+  if (training) {  // mean and rstd (given ones otherwise), then the biased variance of the batch
+    const double inv_m = 1.0 / (double)(B * P);
+    sum_samples(part.data(), B, N, total.data());
+    for (int o = 0; o < N; ++o) mean[o] = (float)(total[o] * inv_m);
+    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      for (int64_t b = b0; b < b1; ++b) channel_sums<NT>(z + b * P * N, (int)P, N, mean, part.data() + b * N);
+    });
+    sum_samples(part.data(), B, N, total.data());
+    for (int o = 0; o < N; ++o) {
+      var[o] = (float)(total[o] * inv_m);
+      rstd[o] = 1.f / std::sqrt(var[o] + eps);
+    }
+  }
+  std::vector<float> scale(N), shift(N);
+  norm_affine(mean, rstd, gamma, beta, N, N, scale.data(), shift.data());
+  at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b)
+      normalize_out<NT>(z + b * P * N, x + b * P * C, scale.data(), shift.data(), y + b * P * N, (int)P, N, residual,
+                        act);
+  });
+}
+
+// dz = g * A + z * Bc + Cc with, in training, the batch statistics' own gradient:
+//   dz = gamma * rstd * (g - mean_batch(g) - xhat * mean_batch(g * xhat)),
+// and in eval (fixed statistics) dz = g * gamma * rstd.
+template <int CT, int NT>
+void bn_backward_impl(const float* dy, const float* x, const float* z, const float* mean, const float* rstd,
+                      const float* wdT, const float* wdTf, const float* wp, const float* gamma, const float* beta,
+                      float* dx, float* part, float* ggamma, float* gbeta, int64_t B, int H, int W, int C, int N,
+                      bool residual, bool act, bool training) {
+  const int64_t P = (int64_t)H * W;
+  std::vector<float> scale(N), shift(N), xs(N), xb(N), A(N), Bc(N), Cc(N);
+  norm_affine(mean, rstd, gamma, beta, N, N, scale.data(), shift.data());
+  for (int o = 0; o < N; ++o) {
+    xs[o] = rstd[o];
+    xb[o] = -mean[o] * rstd[o];
+  }
+  // Pass 1: per-sample sums of g and g * xhat.
+  std::vector<float> sums(B * 2 * N);
+  at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    std::vector<float> gbuf(P * N);
+    for (int64_t b = b0; b < b1; ++b)
+      backward_pass1<NT>(dy + b * P * N, z + b * P * N, x + b * P * C, scale.data(), shift.data(), xs.data(),
+                         xb.data(), gbuf.data(), sums.data() + b * 2 * N, sums.data() + b * 2 * N + N, (int)P, N,
+                         residual, act);
+  });
+  std::vector<double> sg(N, 0.0), sgx(N, 0.0);
+  for (int64_t b = 0; b < B; ++b)
+    for (int o = 0; o < N; ++o) {
+      sg[o] += sums[b * 2 * N + o];
+      sgx[o] += sums[b * 2 * N + N + o];
+    }
+  const double inv_m = 1.0 / (double)(B * P);
+  for (int o = 0; o < N; ++o) {
+    ggamma[o] = (float)sgx[o];
+    gbeta[o] = (float)sg[o];
+    const double a = (double)gamma[o] * rstd[o];
+    A[o] = (float)a;
+    Bc[o] = training ? (float)(-a * rstd[o] * sgx[o] * inv_m) : 0.f;
+    Cc[o] = training ? (float)(a * ((double)mean[o] * rstd[o] * sgx[o] - sg[o]) * inv_m) : 0.f;
+  }
+  // Pass 2: dz, then the weight gradients and dx, per fixed chunk of samples.
+  const int64_t nchunks = (B + kChunk - 1) / kChunk;
+  const int64_t psz = (int64_t)C * N + 9 * C;
+  at::parallel_for(0, nchunks, 1, [&](int64_t c0, int64_t c1) {
+    std::vector<float> gbuf(P * N), dzbuf(P * N), dbuf(P * C), ddbuf(P * C), tmp(N), unused(2 * N);
+    for (int64_t ch = c0; ch < c1; ++ch) {
+      float* gwpT = part + ch * psz;
+      std::memset(gwpT, 0, sizeof(float) * psz);
+      float* gwdT = gwpT + C * N;
+      const int64_t e = std::min(B, (ch + 1) * kChunk);
+      for (int64_t b = ch * kChunk; b < e; ++b) {
+        const float* g = dy + b * P * N;
+        if (act) {  // the ReLU mask again, bit-exactly as in pass 1
+          backward_pass1<NT>(g, z + b * P * N, x + b * P * C, scale.data(), shift.data(), xs.data(), xb.data(),
+                             gbuf.data(), unused.data(), unused.data() + N, (int)P, N, residual, act);
+          g = gbuf.data();
+        }
+        backward_dz<NT>(g, z + b * P * N, A.data(), Bc.data(), Cc.data(), dzbuf.data(), (int)P, N);
+        backward_from_dz<CT, NT>(x + b * P * C, dzbuf.data(), g, wdT, wdTf, wp, dx ? dx + b * P * C : nullptr, gwpT,
+                                 gwdT, dbuf.data(), ddbuf.data(), tmp.data(), H, W, C, N, residual);
       }
     }
   });
@@ -694,6 +840,26 @@ Params prepare_params(const torch::Tensor& wd, const torch::Tensor& wp, const to
   return pr;
 }
 
+// Sums the chunk partials (each [C][N] pointwise, [9][C] depthwise, then anything else) in chunk
+// order on this thread, into chunk 0's buffer (the result does not depend on threads), and returns
+// the depthwise [C,1,3,3] and pointwise [N,C,1,1] weight gradients in PyTorch's layout.
+std::pair<torch::Tensor, torch::Tensor> weight_grads(std::vector<float>& part, int64_t nchunks, int64_t C, int64_t N,
+                                                     const at::TensorOptions& opts) {
+  const int64_t psz = (int64_t)part.size() / std::max<int64_t>(nchunks, 1);
+  for (int64_t ch = 1; ch < nchunks; ++ch)
+    for (int64_t i = 0; i < psz; ++i) part[i] += part[ch * psz + i];
+  auto gwd = at::empty({C, 1, 3, 3}, opts), gwp = at::empty({N, C, 1, 1}, opts);
+  float* pwp = gwp.data_ptr<float>();
+  float* pwd = gwd.data_ptr<float>();
+  const float* tw = part.data();  // [C][N]
+  const float* td = tw + C * N;   // [9][C]
+  for (int64_t o = 0; o < N; ++o)
+    for (int64_t c = 0; c < C; ++c) pwp[o * C + c] = tw[c * N + o];
+  for (int64_t c = 0; c < C; ++c)
+    for (int k = 0; k < 9; ++k) pwd[c * 9 + k] = td[k * C + c];
+  return {gwd, gwp};
+}
+
 }  // namespace
 
 // Returns (y, z, mean, rstd); z (pre-norm values, channels_last) is empty unless save is true.
@@ -744,22 +910,76 @@ std::vector<torch::Tensor> separable_backward(torch::Tensor dy, torch::Tensor x,
                pr.wp.data_ptr<float>(), pr.gamma.data_ptr<float>(), pr.beta.data_ptr<float>(),
                need_dx ? dx.data_ptr<float>() : nullptr, part.data(), B, (int)H, (int)W, (int)C, (int)N,
                (int)groups, residual, act);
-  // Sum the chunk partials in chunk order on this thread: the result does not depend on threads.
-  std::vector<float> total(psz, 0.f);
-  for (int64_t ch = 0; ch < nchunks; ++ch)
-    for (int64_t i = 0; i < psz; ++i) total[i] += part[ch * psz + i];
-  auto gwd = at::empty({C, 1, 3, 3}, opts), gwp = at::empty({N, C, 1, 1}, opts);
+  auto [gwd, gwp] = weight_grads(part, nchunks, C, N, opts);
+  const float* td = part.data() + C * N + 9 * C;  // chunk 0's gamma / beta partials hold the totals now
   auto ggamma = at::empty({N}, opts), gbeta = at::empty({N}, opts);
-  float* pwp = gwp.data_ptr<float>();
-  float* pwd = gwd.data_ptr<float>();
-  const float* tw = total.data();            // [C][N]
-  const float* td = tw + C * N;              // [9][C]
-  for (int64_t o = 0; o < N; ++o)
-    for (int64_t c = 0; c < C; ++c) pwp[o * C + c] = tw[c * N + o];
-  for (int64_t c = 0; c < C; ++c)
-    for (int k = 0; k < 9; ++k) pwd[c * 9 + k] = td[k * C + c];
-  std::memcpy(ggamma.data_ptr<float>(), td + 9 * C, sizeof(float) * N);
-  std::memcpy(gbeta.data_ptr<float>(), td + 9 * C + N, sizeof(float) * N);
+  std::memcpy(ggamma.data_ptr<float>(), td, sizeof(float) * N);
+  std::memcpy(gbeta.data_ptr<float>(), td + N, sizeof(float) * N);
+  return {dx, gwd, gwp, ggamma, gbeta};
+}
+
+// BatchNorm layer, forward. training: the batch's statistics, returned as (mean, rstd, biased
+// variance) for the running statistics; else the given running mean / variance. Returns
+// (y, z, mean, rstd, var); z (pre-norm values, channels_last) is always computed (two passes).
+std::vector<torch::Tensor> separable_bn_forward(torch::Tensor x, torch::Tensor wd, torch::Tensor wp,
+                                                torch::Tensor gamma, torch::Tensor beta, torch::Tensor running_mean,
+                                                torch::Tensor running_var, double eps, bool residual, bool act,
+                                                bool training) {
+  check_act(x, "x");
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  const int64_t N = wp.size(0);
+  TORCH_CHECK(!residual || C == N, "a residual layer keeps the channel count");
+  TORCH_CHECK(!training || B * H * W > 1, "BatchNorm needs more than one value per channel when training");
+  const Params pr = prepare_params(wd, wp, gamma, beta, C, N, false, true);
+  auto opts = x.options();
+  auto y = at::empty({B, N, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast));
+  auto z = at::empty({B, N, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast));
+  auto mean = at::empty({N}, opts), rstd = at::empty({N}, opts), var = at::empty({N}, opts);
+  if (!training) {
+    TORCH_CHECK(running_mean.numel() == N && running_var.numel() == N, "running statistics do not match the layer");
+    const auto rm = running_mean.contiguous().to(at::kFloat), rv = running_var.contiguous().to(at::kFloat);
+    for (int64_t o = 0; o < N; ++o) {
+      mean.data_ptr<float>()[o] = rm.data_ptr<float>()[o];
+      var.data_ptr<float>()[o] = rv.data_ptr<float>()[o];
+      rstd.data_ptr<float>()[o] = 1.f / std::sqrt(rv.data_ptr<float>()[o] + (float)eps);
+    }
+  }
+  SEP_DISPATCH(C, N, bn_forward_impl, x.data_ptr<float>(), pr.wdT.data(), pr.wpT.data(), pr.gamma.data_ptr<float>(),
+               pr.beta.data_ptr<float>(), y.data_ptr<float>(), z.data_ptr<float>(), mean.data_ptr<float>(),
+               rstd.data_ptr<float>(), var.data_ptr<float>(), B, (int)H, (int)W, (int)C, (int)N, (float)eps, residual,
+               act, training);
+  return {y, z, mean, rstd, var};
+}
+
+// BatchNorm layer, backward (training: through the batch statistics; else through fixed ones).
+// Returns (dx or undefined, d depthwise weight, d pointwise weight, d gamma, d beta).
+std::vector<torch::Tensor> separable_bn_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor z,
+                                                 torch::Tensor mean, torch::Tensor rstd, torch::Tensor wd,
+                                                 torch::Tensor wp, torch::Tensor gamma, torch::Tensor beta,
+                                                 bool residual, bool act, bool training, bool need_dx) {
+  check_act(dy, "grad_output");
+  check_act(x, "x");
+  check_act(z, "z");
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  const int64_t N = wp.size(0);
+  TORCH_CHECK(dy.sizes() == z.sizes() && z.size(0) == B && z.size(1) == N && z.size(2) == H && z.size(3) == W,
+              "grad_output shape does not match the layer output");
+  TORCH_CHECK(mean.is_contiguous() && rstd.is_contiguous() && mean.numel() == N && rstd.numel() == N,
+              "bad saved statistics");
+  const Params pr = prepare_params(wd, wp, gamma, beta, C, N, true, false);
+  auto opts = x.options();
+  torch::Tensor dx = need_dx ? at::empty({B, C, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast))
+                             : torch::Tensor();
+  const int64_t nchunks = (B + kChunk - 1) / kChunk;
+  const int64_t psz = C * N + 9 * C;
+  std::vector<float> part(std::max<int64_t>(nchunks, 1) * psz);
+  auto ggamma = at::empty({N}, opts), gbeta = at::empty({N}, opts);
+  SEP_DISPATCH(C, N, bn_backward_impl, dy.data_ptr<float>(), x.data_ptr<float>(), z.data_ptr<float>(),
+               mean.data_ptr<float>(), rstd.data_ptr<float>(), pr.wdT.data(), pr.wdTf.data(),
+               pr.wp.data_ptr<float>(), pr.gamma.data_ptr<float>(), pr.beta.data_ptr<float>(),
+               need_dx ? dx.data_ptr<float>() : nullptr, part.data(), ggamma.data_ptr<float>(),
+               gbeta.data_ptr<float>(), B, (int)H, (int)W, (int)C, (int)N, residual, act, training);
+  auto [gwd, gwp] = weight_grads(part, nchunks, C, N, opts);
   return {dx, gwd, gwp, ggamma, gbeta};
 }
 
@@ -768,5 +988,7 @@ void register_decoder(pybind11::module& m);  // decoder.cpp (same extension)
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &separable_forward, "fused separable layer forward");
   m.def("backward", &separable_backward, "fused separable layer backward");
+  m.def("bn_forward", &separable_bn_forward, "fused separable layer forward, BatchNorm");
+  m.def("bn_backward", &separable_bn_backward, "fused separable layer backward, BatchNorm");
   register_decoder(m);
 }
