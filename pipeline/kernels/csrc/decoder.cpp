@@ -24,7 +24,7 @@
 // that chunk's buffer, and the chunk partials are added in chunk order on one thread, so they are
 // bit-identical between runs and for any number of threads (as in separable.cpp).
 
-#include <torch/extension.h>
+#include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -349,7 +349,7 @@ struct Plan {
 inline int64_t padded(int H, int W, int C) { return (int64_t)(H + 2) * (W + 2) * C; }
 inline int pix(int y, int x, int Wp, int C) { return (y * Wp + x) * C; }  // offset of padded pixel (y, x)
 
-void build_plan(Plan& pl, int H0, int W0, int C0, int OUT, const std::vector<torch::Tensor>& w, bool backward) {
+void build_plan(Plan& pl, int H0, int W0, int C0, int OUT, const std::vector<at::Tensor>& w, bool backward) {
   for (int l = 0; l < 4; ++l) {
     pl.H[l] = H0 << l;
     pl.W[l] = W0 << l;
@@ -520,7 +520,7 @@ void backward_sample(const Plan& pl, const PartLayout& lay, const float* dy, con
   }
 }
 
-void check_act(const torch::Tensor& t, const char* name) {
+void check_act(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
   TORCH_CHECK(t.dim() == 4, name, " must be 4-D [N, C, H, W]");
@@ -528,7 +528,7 @@ void check_act(const torch::Tensor& t, const char* name) {
 }
 
 // Contiguous (NCHW-ordered) copies of the weights, shapes checked against c and out.
-std::vector<torch::Tensor> check_weights(const std::vector<torch::Tensor>& w, int64_t C0, int64_t* out) {
+std::vector<at::Tensor> check_weights(const std::vector<at::Tensor>& w, int64_t C0, int64_t* out) {
   TORCH_CHECK(w.size() == 4, "expected 4 weights");
   TORCH_CHECK(C0 % 4 == 0 && C0 > 0, "the channel count must be divisible by 4");
   for (const auto& t : w)
@@ -539,7 +539,7 @@ std::vector<torch::Tensor> check_weights(const std::vector<torch::Tensor>& w, in
                   w[2].sizes() == at::IntArrayRef({C0 / 2, C0 / 4, 4, 4}) &&
                   w[3].sizes() == at::IntArrayRef({*out, C0 / 4, 3, 3}) && *out > 0,
               "weight shapes do not match the decoder");
-  std::vector<torch::Tensor> r;
+  std::vector<at::Tensor> r;
   for (const auto& t : w) r.push_back(t.contiguous());
   return r;
 }
@@ -548,14 +548,14 @@ std::vector<torch::Tensor> check_weights(const std::vector<torch::Tensor>& w, in
 
 // Returns (y, a1, a2, a3): a1..a3 (the padded ReLU outputs, [B, (H_l + 2) * (W_l + 2) * C_l]) are
 // empty unless save is true.
-std::vector<torch::Tensor> decoder_forward(torch::Tensor x, std::vector<torch::Tensor> weights,
-                                           std::vector<torch::Tensor> biases, bool save) {
+std::vector<at::Tensor> decoder_forward(at::Tensor x, std::vector<at::Tensor> weights,
+                                           std::vector<at::Tensor> biases, bool save) {
   check_act(x, "x");
   const int64_t B = x.size(0), C0 = x.size(1), H0 = x.size(2), W0 = x.size(3);
   int64_t OUT = 0;
   const auto w = check_weights(weights, C0, &OUT);
   TORCH_CHECK(biases.size() == 4, "expected 4 biases");
-  std::vector<torch::Tensor> b;
+  std::vector<at::Tensor> b;
   const int64_t bn[4] = {C0, C0 / 2, C0 / 4, OUT};
   for (int l = 0; l < 4; ++l) {
     TORCH_CHECK(biases[l].device().is_cpu() && biases[l].scalar_type() == at::kFloat && biases[l].numel() == bn[l],
@@ -567,8 +567,8 @@ std::vector<torch::Tensor> decoder_forward(torch::Tensor x, std::vector<torch::T
   for (int l = 0; l < 4; ++l) pl.bias[l] = b[l].data_ptr<float>();
   auto opts = x.options();
   auto y = at::empty({B, OUT, H0 * 8, W0 * 8}, opts.memory_format(at::MemoryFormat::ChannelsLast));
-  std::vector<torch::Tensor> saved(3);
-  for (int l = 0; l < 3; ++l) saved[l] = save ? at::empty({B, pl.psz[l + 1]}, opts) : torch::Tensor();
+  std::vector<at::Tensor> saved(3);
+  for (int l = 0; l < 3; ++l) saved[l] = save ? at::empty({B, pl.psz[l + 1]}, opts) : at::Tensor();
   const float* xp = x.data_ptr<float>();
   float* yp = y.data_ptr<float>();
   const int64_t xs = H0 * W0 * C0, ys = pl.H[3] * pl.W[3] * OUT;
@@ -594,8 +594,8 @@ std::vector<torch::Tensor> decoder_forward(torch::Tensor x, std::vector<torch::T
 }
 
 // Returns (dx or undefined, dW1, db1, dW2, db2, dW3, db3, dW4, db4).
-std::vector<torch::Tensor> decoder_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor a1, torch::Tensor a2,
-                                            torch::Tensor a3, std::vector<torch::Tensor> weights, bool need_dx) {
+std::vector<at::Tensor> decoder_backward(at::Tensor dy, at::Tensor x, at::Tensor a1, at::Tensor a2,
+                                            at::Tensor a3, std::vector<at::Tensor> weights, bool need_dx) {
   check_act(dy, "grad_output");
   check_act(x, "x");
   const int64_t B = x.size(0), C0 = x.size(1), H0 = x.size(2), W0 = x.size(3);
@@ -605,14 +605,14 @@ std::vector<torch::Tensor> decoder_backward(torch::Tensor dy, torch::Tensor x, t
               "grad_output shape does not match the decoder output");
   Plan pl;
   build_plan(pl, (int)H0, (int)W0, (int)C0, (int)OUT, w, true);
-  const torch::Tensor* sv[3] = {&a1, &a2, &a3};
+  const at::Tensor* sv[3] = {&a1, &a2, &a3};
   for (int l = 0; l < 3; ++l)
     TORCH_CHECK(sv[l]->is_contiguous() && sv[l]->scalar_type() == at::kFloat && sv[l]->numel() == B * pl.psz[l + 1],
                 "bad saved activations");
   const PartLayout lay(pl);
   auto opts = x.options();
-  torch::Tensor dx = need_dx ? at::empty({B, C0, H0, W0}, opts.memory_format(at::MemoryFormat::ChannelsLast))
-                             : torch::Tensor();
+  at::Tensor dx = need_dx ? at::empty({B, C0, H0, W0}, opts.memory_format(at::MemoryFormat::ChannelsLast))
+                             : at::Tensor();
   const int64_t nchunks = (B + kChunk - 1) / kChunk;
   // Uninitialised: every chunk zeroes its own partial.
   std::unique_ptr<float[]> part(new float[std::max<int64_t>(nchunks, 1) * lay.size]);
@@ -650,7 +650,7 @@ std::vector<torch::Tensor> decoder_backward(torch::Tensor dy, torch::Tensor x, t
       for (int64_t i = i0; i < i1; ++i) t[i] += p[i];
     }
   });
-  std::vector<torch::Tensor> r{dx};
+  std::vector<at::Tensor> r{dx};
   for (int l = 0; l < 3; ++l) {
     const int Ci = pl.C[l], Co = pl.C[l + 1];
     auto gw = at::empty({Ci, Co, 4, 4}, opts);
@@ -677,10 +677,4 @@ std::vector<torch::Tensor> decoder_backward(torch::Tensor dy, torch::Tensor x, t
   r.push_back(gw4);
   r.push_back(gb4);
   return r;
-}
-
-// Called from the extension's one PYBIND11_MODULE (separable.cpp).
-void register_decoder(pybind11::module& m) {
-  m.def("decoder_forward", &decoder_forward, "fused decoder forward");
-  m.def("decoder_backward", &decoder_backward, "fused decoder backward");
 }

@@ -21,8 +21,11 @@
 //   backward: mask + per-channel sums -> dz -> recompute depthwise -> dW_pointwise += d^T dz
 //             -> dd = dz W -> dW_depthwise -> dx = depthwise(dd, flipped taps) (+ residual grad)
 
-#include <torch/extension.h>
+// ATen and torch's pybind11 casters, not <torch/extension.h>: the whole C++ API there doubles the
+// build time of each source (the fused kernels are compiled on a user's machine, on first use).
+#include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
 
 #include <algorithm>
 #include <cmath>
@@ -779,15 +782,15 @@ void bn_backward_impl(const float* dy, const float* x, const float* z, const flo
   });
 }
 
-void check_act(const torch::Tensor& t, const char* name) {
+void check_act(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
   TORCH_CHECK(t.dim() == 4, name, " must be 4-D [N, C, H, W]");
   TORCH_CHECK(t.is_contiguous(at::MemoryFormat::ChannelsLast), name, " must be channels_last contiguous");
 }
 
-void check_params(const torch::Tensor& wd, const torch::Tensor& wp, const torch::Tensor& gamma,
-                  const torch::Tensor& beta) {
+void check_params(const at::Tensor& wd, const at::Tensor& wp, const at::Tensor& gamma,
+                  const at::Tensor& beta) {
   for (const auto* t : {&wd, &wp, &gamma, &beta}) {
     TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == at::kFloat, "parameters must be float32 CPU tensors");
   }
@@ -809,11 +812,11 @@ void check_params(const torch::Tensor& wd, const torch::Tensor& wp, const torch:
 // to the kernel itself.
 struct Params {
   std::vector<float> wdT, wdTf, wpT;  // [9][C], flipped taps [9][C], [C][N]
-  torch::Tensor wp, gamma, beta;      // contiguous
+  at::Tensor wp, gamma, beta;      // contiguous
 };
 
-Params prepare_params(const torch::Tensor& wd, const torch::Tensor& wp, const torch::Tensor& gamma,
-                      const torch::Tensor& beta, int64_t C, int64_t N, bool flipped, bool transposed) {
+Params prepare_params(const at::Tensor& wd, const at::Tensor& wp, const at::Tensor& gamma,
+                      const at::Tensor& beta, int64_t C, int64_t N, bool flipped, bool transposed) {
   check_params(wd, wp, gamma, beta);
   TORCH_CHECK(wd.numel() == C * 9 && wp.numel() == N * C && gamma.numel() == N && beta.numel() == N,
               "parameter shapes do not match the input");
@@ -843,7 +846,7 @@ Params prepare_params(const torch::Tensor& wd, const torch::Tensor& wp, const to
 // Sums the chunk partials (each [C][N] pointwise, [9][C] depthwise, then anything else) in chunk
 // order on this thread, into chunk 0's buffer (the result does not depend on threads), and returns
 // the depthwise [C,1,3,3] and pointwise [N,C,1,1] weight gradients in PyTorch's layout.
-std::pair<torch::Tensor, torch::Tensor> weight_grads(std::vector<float>& part, int64_t nchunks, int64_t C, int64_t N,
+std::pair<at::Tensor, at::Tensor> weight_grads(std::vector<float>& part, int64_t nchunks, int64_t C, int64_t N,
                                                      const at::TensorOptions& opts) {
   const int64_t psz = (int64_t)part.size() / std::max<int64_t>(nchunks, 1);
   for (int64_t ch = 1; ch < nchunks; ++ch)
@@ -863,8 +866,8 @@ std::pair<torch::Tensor, torch::Tensor> weight_grads(std::vector<float>& part, i
 }  // namespace
 
 // Returns (y, z, mean, rstd); z (pre-norm values, channels_last) is empty unless save is true.
-std::vector<torch::Tensor> separable_forward(torch::Tensor x, torch::Tensor wd, torch::Tensor wp, torch::Tensor gamma,
-                                             torch::Tensor beta, int64_t groups, double eps, bool residual, bool act,
+std::vector<at::Tensor> separable_forward(at::Tensor x, at::Tensor wd, at::Tensor wp, at::Tensor gamma,
+                                             at::Tensor beta, int64_t groups, double eps, bool residual, bool act,
                                              bool save) {
   check_act(x, "x");
   const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
@@ -874,7 +877,7 @@ std::vector<torch::Tensor> separable_forward(torch::Tensor x, torch::Tensor wd, 
   const Params pr = prepare_params(wd, wp, gamma, beta, C, N, false, true);
   auto opts = x.options();
   auto y = at::empty({B, N, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast));
-  torch::Tensor z = save ? at::empty({B, N, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast)) : torch::Tensor();
+  at::Tensor z = save ? at::empty({B, N, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast)) : at::Tensor();
   auto mean = at::empty({B, groups}, opts), rstd = at::empty({B, groups}, opts);
   SEP_DISPATCH(C, N, forward_impl, x.data_ptr<float>(), pr.wdT.data(), pr.wpT.data(), pr.gamma.data_ptr<float>(),
                pr.beta.data_ptr<float>(), y.data_ptr<float>(), save ? z.data_ptr<float>() : nullptr,
@@ -884,9 +887,9 @@ std::vector<torch::Tensor> separable_forward(torch::Tensor x, torch::Tensor wd, 
 }
 
 // Returns (dx or undefined, d depthwise weight [C,1,3,3], d pointwise weight [N,C,1,1], d gamma, d beta).
-std::vector<torch::Tensor> separable_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor z, torch::Tensor mean,
-                                              torch::Tensor rstd, torch::Tensor wd, torch::Tensor wp,
-                                              torch::Tensor gamma, torch::Tensor beta, int64_t groups, bool residual,
+std::vector<at::Tensor> separable_backward(at::Tensor dy, at::Tensor x, at::Tensor z, at::Tensor mean,
+                                              at::Tensor rstd, at::Tensor wd, at::Tensor wp,
+                                              at::Tensor gamma, at::Tensor beta, int64_t groups, bool residual,
                                               bool act, bool need_dx) {
   check_act(dy, "grad_output");
   check_act(x, "x");
@@ -900,8 +903,8 @@ std::vector<torch::Tensor> separable_backward(torch::Tensor dy, torch::Tensor x,
               "bad saved statistics");
   const Params pr = prepare_params(wd, wp, gamma, beta, C, N, true, false);
   auto opts = x.options();
-  torch::Tensor dx = need_dx ? at::empty({B, C, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast))
-                             : torch::Tensor();
+  at::Tensor dx = need_dx ? at::empty({B, C, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast))
+                             : at::Tensor();
   const int64_t nchunks = (B + kChunk - 1) / kChunk;
   const int64_t psz = C * N + 9 * C + 2 * N;
   std::vector<float> part(std::max<int64_t>(nchunks, 1) * psz);
@@ -921,9 +924,9 @@ std::vector<torch::Tensor> separable_backward(torch::Tensor dy, torch::Tensor x,
 // BatchNorm layer, forward. training: the batch's statistics, returned as (mean, rstd, biased
 // variance) for the running statistics; else the given running mean / variance. Returns
 // (y, z, mean, rstd, var); z (pre-norm values, channels_last) is always computed (two passes).
-std::vector<torch::Tensor> separable_bn_forward(torch::Tensor x, torch::Tensor wd, torch::Tensor wp,
-                                                torch::Tensor gamma, torch::Tensor beta, torch::Tensor running_mean,
-                                                torch::Tensor running_var, double eps, bool residual, bool act,
+std::vector<at::Tensor> separable_bn_forward(at::Tensor x, at::Tensor wd, at::Tensor wp,
+                                                at::Tensor gamma, at::Tensor beta, at::Tensor running_mean,
+                                                at::Tensor running_var, double eps, bool residual, bool act,
                                                 bool training) {
   check_act(x, "x");
   const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
@@ -953,9 +956,9 @@ std::vector<torch::Tensor> separable_bn_forward(torch::Tensor x, torch::Tensor w
 
 // BatchNorm layer, backward (training: through the batch statistics; else through fixed ones).
 // Returns (dx or undefined, d depthwise weight, d pointwise weight, d gamma, d beta).
-std::vector<torch::Tensor> separable_bn_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor z,
-                                                 torch::Tensor mean, torch::Tensor rstd, torch::Tensor wd,
-                                                 torch::Tensor wp, torch::Tensor gamma, torch::Tensor beta,
+std::vector<at::Tensor> separable_bn_backward(at::Tensor dy, at::Tensor x, at::Tensor z,
+                                                 at::Tensor mean, at::Tensor rstd, at::Tensor wd,
+                                                 at::Tensor wp, at::Tensor gamma, at::Tensor beta,
                                                  bool residual, bool act, bool training, bool need_dx) {
   check_act(dy, "grad_output");
   check_act(x, "x");
@@ -968,8 +971,8 @@ std::vector<torch::Tensor> separable_bn_backward(torch::Tensor dy, torch::Tensor
               "bad saved statistics");
   const Params pr = prepare_params(wd, wp, gamma, beta, C, N, true, false);
   auto opts = x.options();
-  torch::Tensor dx = need_dx ? at::empty({B, C, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast))
-                             : torch::Tensor();
+  at::Tensor dx = need_dx ? at::empty({B, C, H, W}, opts.memory_format(at::MemoryFormat::ChannelsLast))
+                             : at::Tensor();
   const int64_t nchunks = (B + kChunk - 1) / kChunk;
   const int64_t psz = C * N + 9 * C;
   std::vector<float> part(std::max<int64_t>(nchunks, 1) * psz);
@@ -983,12 +986,17 @@ std::vector<torch::Tensor> separable_bn_backward(torch::Tensor dy, torch::Tensor
   return {dx, gwd, gwp, ggamma, gbeta};
 }
 
-void register_decoder(pybind11::module& m);  // decoder.cpp (same extension)
+// decoder.cpp (same extension)
+std::vector<at::Tensor> decoder_forward(at::Tensor x, std::vector<at::Tensor> weights, std::vector<at::Tensor> biases,
+                                        bool save);
+std::vector<at::Tensor> decoder_backward(at::Tensor dy, at::Tensor x, at::Tensor a1, at::Tensor a2, at::Tensor a3,
+                                         std::vector<at::Tensor> weights, bool need_dx);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &separable_forward, "fused separable layer forward");
   m.def("backward", &separable_backward, "fused separable layer backward");
   m.def("bn_forward", &separable_bn_forward, "fused separable layer forward, BatchNorm");
   m.def("bn_backward", &separable_bn_backward, "fused separable layer backward, BatchNorm");
-  register_decoder(m);
+  m.def("decoder_forward", &decoder_forward, "fused decoder forward");
+  m.def("decoder_backward", &decoder_backward, "fused decoder backward");
 }
