@@ -69,7 +69,7 @@ split:
 
 pretext:
   tasks: [colorization, edge, triplet]   # one pretrain@<task> stage each: add or drop names here
-  model: {norm: group}                   # ModelConfig overrides shared by every task
+  model: {input: grey, norm: batch, xyr_output: linear}   # ModelConfig overrides shared by every task: what the robots run (README "On the robot")
   colorization: {}
   edge: {}
   triplet: {embedding_dim: 64, margin: 0.2, ball_anchors_only: true}   # a task may add train: {epochs: ...}

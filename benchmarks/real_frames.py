@@ -24,6 +24,9 @@ in the same run:
   (``pipeline.spqr.SpqrScorer``), once per fold.
   With ``--inits ... spqr`` the same model is also fine-tuned by the recipe (``pipeline spqr``:
   ``python -m pipeline import-spqr`` reads it into the detector, grey, SPQR's layout).
+* **NAME spqr-files** (``--spqr-files``): each deployable model above as ``export`` writes it for
+  SPQR's robots, its three ONNX files run in ONNX Runtime on grey float 0..255 patches
+  (``pipeline.spqr.SpqrScorer``): what a team's robot computes, not our reading of it.
 * **pipeline NAME** (``--variant NAME SECTION.KEY=VALUE ...``): the recipe with those overrides
   on top, e.g. ``--variant grey pretext.model.input=grey``; compared with the recipe per fold and
   seed.
@@ -95,6 +98,7 @@ from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
 from pipeline.spqr import SpqrModel, SpqrScorer  # noqa: E402
+from pipeline.targets import robot_problems, write_spqr_folder  # noqa: E402
 from pipeline.training import FrameData, PatchData  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -281,16 +285,15 @@ def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frame
                                                                       "models/proposer.py", "numerics.py"))
         key = hashlib.sha256(repr((params, train_config, [(f, split_of[f]) for f in ids])).encode() + code)
         cached = cache / f"proposer-{key.hexdigest()[:16]}.pt"
-        if cached.is_file():
-            return load_proposer(cached)[0]
-        proposer = fold_proposer(params_path, table, data, frames, labels, out)
-        cache.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out, cached)
-        return proposer
+        if not cached.is_file():
+            fold_proposer(params_path, table, data, frames, labels, out)
+            cache.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(out, cached)
+        return load_proposer(cached)[0]
     frame_data = FrameData.from_frames(((f, frames[f]) for f in ids), frame_circles(labels),
                                        tuple(params.input_size))
-    return train_proposer(frame_data, np.array([split_of[f] for f in ids]), params, train_config, out,
-                          progress=False)
+    train_proposer(frame_data, np.array([split_of[f] for f in ids]), params, train_config, out, progress=False)
+    return load_proposer(out)[0]  # as the detect and final stages load it, cached or not
 
 
 def coverage_table(rows: list[dict]) -> str:
@@ -491,6 +494,10 @@ def main(argv=None) -> int:
     parser.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "SECTION.KEY=VALUE"),
                         help="also train the recipe (random init) with these overrides on top, as row 'pipeline NAME', "
                              "compared with the recipe per fold and seed (repeatable)")
+    parser.add_argument("--spqr-files", action="store_true",
+                        help="also score each deployable model (input grey, norm batch or none, linear x y r) as "
+                             "export writes it for SPQR's robots: its three ONNX files in ONNX Runtime, fed as "
+                             "BallPerceptorOnnx feeds them (row 'NAME spqr-files')")
     parser.add_argument("--no-detect", action="store_true", help="patch metrics only (no full-frame detect)")
     parser.add_argument("--candidates-only", action="store_true",
                         help="the proposer and the candidates' coverage only (no patch models)")
@@ -614,6 +621,11 @@ def main(argv=None) -> int:
                     scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
                     record(name, seed, scorer, f"seed {seed} {name:9s} ({n} train patches, {balls} balls, "
                                                f"{seconds:.0f} s)")
+                    if args.spqr_files and isinstance(model, BallDetector) and not robot_problems(model.config):
+                        folder = Path(tmp) / f"fold{k}-{name.replace(' ', '-')}-{seed}-spqr-files"
+                        write_spqr_folder(model, folder, seed=seed)
+                        record(f"{name} spqr-files", seed, SpqrScorer(SpqrModel(folder)),
+                               f"seed {seed} {name} as SPQR's three ONNX files (ONNX Runtime, grey float 0..255)")
         print()
         if coverage_rows:
             print("Candidates on the test folds (a ball covered: a window holds its centre at a trained scale, "
