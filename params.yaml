@@ -31,6 +31,7 @@ prelabel:
   clip_weights: ""       # local CLIP ViT-B-32.pt to set the prompts; empty: the checkpoint's own vocabulary
   device: auto           # auto = CUDA when present, else CPU
   image_size: 640
+  proposals: classical   # detector: its candidates (the study's proposer is trained later, from these labels); learned reads detect.proposer
 
 patches:
   size: 32               # the model's input side

@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 from pipeline.errors import PipelineError
@@ -44,7 +45,7 @@ def _prelabel(args: argparse.Namespace) -> None:
     from pipeline.proposals import DetectConfig
 
     config = stage_config(PrelabelConfig, args.params, "prelabel", {"backend": args.backend, "weights": args.weights})
-    detect = stage_config(DetectConfig, args.params, "detect")
+    detect = replace(stage_config(DetectConfig, args.params, "detect"), proposals=config.proposals)
     ball_share = stage_config(PatchesConfig, args.params, "patches").ball_share
     result = prelabel(Path(args.frames), Path(args.out), config, Path(args.truth) if args.truth else None,
                       progress=not args.quiet, detect=detect, ball_share=ball_share)

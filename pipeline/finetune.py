@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import schema
 from pipeline.checkpoints import save_checkpoint
 from pipeline.errors import InputError
 from pipeline.limits import setting
@@ -34,7 +35,7 @@ from pipeline.training import PatchData, TrainConfig, fit, seed_everything, sele
 
 RANDOM = "random"
 FINAL = "final"
-SPLITS = ("train", "val", "test")
+SPLITS = schema.SPLITS
 
 
 @dataclass

@@ -1,7 +1,8 @@
 """Stage ``maml`` and command ``adapt``: MAML over deployment conditions, and few-shot adaptation.
 
 Tasks are deployment conditions (:mod:`pipeline.conditions`: the patches' metadata, or colour
-clusters of their frames).
+clusters of their frames), meta-trained on the train split and the unlabelled pool (frames nobody
+reviewed, with their pseudo-labels).
 
 Meta-training, its validation, and the inner loop adapt runs too: :mod:`pipeline.meta_learning`.
 
@@ -51,7 +52,7 @@ from pipeline.models import (
 from pipeline.models.task import Task
 from pipeline.patchset import read_patches
 from pipeline.store import write_json
-from pipeline.study import load_splits
+from pipeline.study import label_free_pool, load_splits
 from pipeline.training import PatchData, seed_everything, select_device
 
 log = logging.getLogger(__name__)
@@ -148,7 +149,7 @@ def maml_stage(splits_dir: str | Path, out_checkpoint: str | Path, metrics_csv: 
         raise ParamsError(f"maml.holdout: unknown condition(s) {unknown} (the data has {known})")
     tasks = task_table(data, params.holdout)
     kept = data.subset(~np.isin(data.conditions, params.holdout))
-    train_tasks = {n: d for n, d in tasks_by_condition(kept.split("train")).items()}
+    train_tasks = {n: d for n, d in tasks_by_condition(label_free_pool(kept)).items()}
     val_tasks = tasks_by_condition(kept.split("val"))
     if not train_tasks:
         raise PipelineError(f"maml: no train-split patches outside the held-out conditions {params.holdout}")

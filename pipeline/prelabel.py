@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,9 @@ class PrelabelConfig:
     clip_weights: str = ""  # local CLIP ViT-B/32 file; empty: the checkpoint's own vocabulary
     device: str = "auto"  # auto = CUDA when present, else CPU
     image_size: int = 640
+    # detector: its candidates. Classical by default: the study's proposer is trained after this
+    # stage, from its labels; learned reads detect.proposer (one trained before, e.g. last event's).
+    proposals: str = setting("classical", choices=("classical", "learned", "sliding"))
 
     def validate(self) -> list[str]:
         problems = []
@@ -94,6 +98,29 @@ def _rows(frame_id: str, dets: list[Detection], labeller: Labeller, config: Prel
     return rows
 
 
+def label_frames(labeller: Labeller, frames: Iterable[tuple[dict, np.ndarray]], config: PrelabelConfig,
+                 done: Callable[[int], object] | None = None) -> pd.DataFrame:
+    """The LABELS table of ``frames`` ((meta, rgb) pairs) in batches of ``config.batch_size``;
+    ``done(n)`` after each batch of n frames."""
+    rows: list[dict] = []
+    batch: list[tuple[dict, np.ndarray]] = []
+
+    def flush() -> None:
+        for (meta, _), dets in zip(batch, labeller.label(batch)):
+            rows.extend(_rows(meta["frame_id"], dets, labeller, config))
+        if done is not None:
+            done(len(batch))
+        batch.clear()
+
+    for item in frames:
+        batch.append(item)
+        if len(batch) >= config.batch_size:
+            flush()
+    if batch:
+        flush()
+    return pd.DataFrame(rows, columns=schema.LABELS.names)
+
+
 @dataclass
 class PrelabelResult:
     labels: pd.DataFrame
@@ -125,23 +152,8 @@ def prelabel(frames_dir: Path, out: Path, config: PrelabelConfig, truth_path: Pa
     if len(frames) == 0:
         raise InputError(frames_dir, "the frames store holds no frames")
     labeller = make_labeller(config, detect, ball_share)
-    rows: list[dict] = []
-    batch: list[tuple[dict, np.ndarray]] = []
-    bar = tqdm(total=len(frames), desc="prelabel", unit="frame", disable=None if progress else True)
-
-    def flush() -> None:
-        for (meta, _), dets in zip(batch, labeller.label(batch)):
-            rows.extend(_rows(meta["frame_id"], dets, labeller, config))
-        bar.update(len(batch))
-        batch.clear()
-
-    for meta, rgb in frames.frames():
-        batch.append((meta, rgb))
-        if len(batch) >= config.batch_size:
-            flush()
-    flush()
-    bar.close()
-    labels = pd.DataFrame(rows, columns=schema.LABELS.names)
+    with tqdm(total=len(frames), desc="prelabel", unit="frame", disable=None if progress else True) as bar:
+        labels = label_frames(labeller, frames.frames(), config, bar.update)
     quality = ball_quality(labels, frames.index, store.read_table(truth_path, schema.TRUTH)) if truth_path else None
     store.write_table(out, labels, schema.LABELS)
     return PrelabelResult(labels, len(frames), time.perf_counter() - start, quality, labeller.version,

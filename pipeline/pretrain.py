@@ -1,8 +1,9 @@
 """Stage ``pretrain@<task>``: self-supervised pretraining of the feature extractor on one pretext task.
 
 Input: the split stage's folder (``patches.parquet`` in the PATCHES schema and ``manifest.csv``
-with patch_id, ..., label, split). The task trains on the train split and validates on val
-(the triplet task's classes are the ball / no-ball labels; the other tasks ignore labels).
+with patch_id, ..., label, split). The task trains on the train split and the unlabelled pool
+(frames nobody reviewed, cut around their pseudo-labels) and validates on val (the triplet task's
+classes are the ball / no-ball labels; the other tasks ignore labels).
 Output: the checkpoint (pipeline.models format, kind = task name: extractor + pretext head),
 the per-epoch curves CSV, a dvclive folder, and a PNG of inputs, targets and predictions.
 
@@ -27,7 +28,7 @@ from pipeline.limits import problems_of
 from pipeline.models import FeatureExtractor, ModelConfig, split_state
 from pipeline.params import build, build_checked, load_section
 from pipeline.pretext import TASKS
-from pipeline.study import PretextParams, load_splits
+from pipeline.study import PretextParams, label_free_pool, load_splits
 from pipeline.training import FitResult, PatchData, TrainConfig, fit, seed_everything, select_device
 
 log = logging.getLogger(__name__)
@@ -107,7 +108,8 @@ def pretrain(splits_dir: str | Path, task_name: str, out_checkpoint: str | Path,
              figure_png: str | Path, config: PretrainConfig, resume: bool = False, progress: bool = True, *,
              live_dir: str | Path | None = None, state_path: str | Path | None = None,
              keep_state: bool = False, data: PatchData | None = None) -> PretrainResult:
-    """Train ``task_name`` on the train split, validate on val, write checkpoint, CSV and figure.
+    """Train ``task_name`` on the train split and the unlabelled pool, validate on val; write
+    checkpoint, CSV and figure.
 
     The per-epoch training state (``state_path``, default ``<checkpoint stem>.state.pt`` beside
     the checkpoint) is what ``resume`` continues from; it is deleted after a successful run
@@ -125,7 +127,7 @@ def pretrain(splits_dir: str | Path, task_name: str, out_checkpoint: str | Path,
     data = data if data is not None else load_splits(splits_dir)
     if data.size != config.model.patch_size:
         config = replace(config, model=replace(config.model, patch_size=data.size))
-    train, val = data.split("train"), data.split("val")
+    train, val = label_free_pool(data), data.split("val")
     task = config.build_task()
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0:

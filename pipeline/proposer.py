@@ -27,7 +27,7 @@ from pipeline.patchset import PatchesConfig
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals
 from pipeline.training import FrameData, TrainConfig, fit, seed_everything
 
-SPLITS = ("train", "val", "test")
+SPLITS = (*schema.SPLITS, schema.UNLABELLED)  # unlabelled: frames with pseudo-labels only
 
 
 @dataclass

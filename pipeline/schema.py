@@ -79,6 +79,10 @@ LABELS = pa.schema(
 # that keep their pseudo-labels. Patches are cut from these frames only (a frame left out is
 # not "a frame with no ball").
 LABELLED_FRAMES = pa.schema([("frame_id", pa.string()), ("status", pa.string())])  # reviewed / unreviewed
+# The split stage's manifest: each patch's split. Patches of unreviewed frames (pseudo-labels only)
+# form the unlabelled pool, which only the stages that learn without labels read.
+UNLABELLED = "unlabelled"
+SPLITS = ("train", "val", "test")
 
 # Ball / no-ball patches: fixed-size RGB crops (raw uint8 bytes, ``size`` x ``size`` x 3) with
 # the ball's position normalised to the patch side, and everything needed to group or split

@@ -21,7 +21,8 @@ from pipeline.errors import InputError, PipelineError
 from pipeline.limits import setting
 from pipeline.patchset import PatchesConfig, cut_patches, read_patches
 
-SPLITS = ("train", "val", "test")
+SPLITS = schema.SPLITS
+UNLABELLED = schema.UNLABELLED
 GROUPINGS = ("source", "sequence", "frame")
 
 
@@ -95,12 +96,22 @@ class SplitResult:
         return f"split by {self.summary['group_by']}: " + ", ".join(parts)
 
 
-def split_patches(patches: pd.DataFrame, index: pd.DataFrame, config: SplitConfig) -> SplitResult:
-    """The manifest (one row per patch: patch id, frame id, group, condition, label, split) and a summary."""
+def split_patches(patches: pd.DataFrame, index: pd.DataFrame, config: SplitConfig,
+                  unreviewed: set[str] | frozenset[str] = frozenset()) -> SplitResult:
+    """The manifest (one row per patch: patch id, frame id, group, condition, label, split) and a summary.
+
+    The groups of reviewed frames are dealt out to train / val / test. Patches of ``unreviewed``
+    frames (pseudo-labels only) form the ``unlabelled`` pool where their group is train or holds
+    no reviewed frame, and are left out where it is val or test (pretraining never sees the
+    images of a recording it is tested on)."""
     keys = dict(zip(index["frame_id"], group_keys(index, config.group_by)))
-    meta = patches[["patch_id", "frame_id", "condition", "label"]].copy()
-    meta["condition"] = meta["condition"].fillna("unknown")
-    meta["group"] = meta["frame_id"].map(keys)
+    all_meta = patches[["patch_id", "frame_id", "condition", "label"]].copy()
+    all_meta["condition"] = all_meta["condition"].fillna("unknown")
+    all_meta["group"] = all_meta["frame_id"].map(keys)
+    pooled = all_meta["frame_id"].isin(unreviewed).to_numpy()
+    meta = all_meta[~pooled].copy()
+    if meta.empty:
+        raise PipelineError("split: no patches of reviewed frames; the refined set must review some frames")
     conditions = meta.groupby("group")["condition"].agg(lambda c: c.value_counts().index[0])
     counts = meta.groupby("group")["label"].agg(positives="sum", count="size")
     groups = pd.DataFrame({"group": counts.index, "condition": conditions.loc[counts.index].to_numpy(),
@@ -112,7 +123,11 @@ def split_patches(patches: pd.DataFrame, index: pd.DataFrame, config: SplitConfi
                             "(independent stills), or give more logs")
     split_of = assign(groups, config.fractions, config.seed)
     meta["split"] = meta["group"].map(split_of)
-    manifest = meta[["patch_id", "frame_id", "group", "condition", "label", "split"]].sort_values(
+    pool = all_meta[pooled].copy()
+    pool["split"] = pool["group"].map(split_of).fillna(UNLABELLED).replace("train", UNLABELLED)
+    left_out = pool[pool["split"] != UNLABELLED]
+    manifest = pd.concat([meta, pool[pool["split"] == UNLABELLED]])[
+        ["patch_id", "frame_id", "group", "condition", "label", "split"]].sort_values(
         "patch_id", kind="stable").reset_index(drop=True)
     summary = {"group_by": config.group_by, "seed": config.seed, "fractions": config.fractions, "splits": {}}
     for s in SPLITS:
@@ -120,10 +135,16 @@ def split_patches(patches: pd.DataFrame, index: pd.DataFrame, config: SplitConfi
         if part.empty or part["label"].nunique() < 2:
             raise PipelineError(f"split: the {s} split would hold {len(part)} patches without both ball and no-ball; "
                                 f"there are too few groups ({len(groups)}) for fractions {config.fractions}")
+    for s in (*SPLITS, UNLABELLED):
+        part = manifest[manifest["split"] == s]
+        if part.empty:
+            continue
         summary["splits"][s] = {
             "patches": len(part), "positives": int(part["label"].sum()), "groups": int(part["group"].nunique()),
             "frames": int(part["frame_id"].nunique()), "share": round(len(part) / len(manifest), 4),
             "per_condition": {c: int(n) for c, n in part["condition"].value_counts().sort_index().items()}}
+    if len(left_out):
+        summary["unreviewed_left_out"] = {"patches": len(left_out), "frames": int(left_out["frame_id"].nunique())}
     return SplitResult(manifest, summary)
 
 
@@ -141,9 +162,14 @@ def split(frames_dir: Path, labels_dir: Path, out: Path, patches_config: Patches
         raise InputError(labels_dir / "frames.parquet", f"{len(stale)} frames are not in the frames store "
                                                         f"{frames_dir}, e.g. {stale[:3]}: labels of another store?")
     origins = dict(zip(covered["frame_id"], covered["status"].map({"reviewed": "refined", "unreviewed": "pseudo"})))
+    unreviewed = frozenset(covered.loc[covered["status"] == "unreviewed", "frame_id"])
     with store.atomic_dir(out) as tmp:
         cut_patches(frames_dir, labels_dir / "labels.parquet", tmp, patches_config, progress, frame_origins=origins)
-        result = split_patches(read_patches(tmp), index, config)
+        patches = read_patches(tmp)
+        result = split_patches(patches, index, config, unreviewed)
+        if len(result.manifest) < len(patches):  # unreviewed frames of val / test recordings
+            kept = patches[patches["patch_id"].isin(result.manifest["patch_id"])]
+            store.write_table(tmp / "patches.parquet", kept.reset_index(drop=True), schema.PATCHES)
         result.manifest.to_csv(tmp / "manifest.csv", index=False)
         store.write_json(tmp / "summary.json", result.summary)
     return result

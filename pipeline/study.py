@@ -11,9 +11,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 from torch import nn
 
+from pipeline import schema
 from pipeline.errors import InputError, ParamsError
 from pipeline.limits import setting
 from pipeline.models import ModelConfig
@@ -22,6 +24,9 @@ from pipeline.pretext import TASKS
 from pipeline.training import PatchData
 
 MANIFEST_COLUMNS = ("patch_id", "split")
+# Frames nobody reviewed (``refine.keep_unreviewed``) are cut around their pseudo-labels into the
+# unlabelled pool: the pretext tasks and MAML learn from it, fine-tuning, val and test never do.
+LABEL_FREE_SPLITS = ("train", schema.UNLABELLED)
 
 
 @dataclass
@@ -46,8 +51,13 @@ class PretextParams:
             raise ParamsError(f"pretext.model: {e}") from None
 
 
+def label_free_pool(data: PatchData) -> PatchData:
+    """The patches the pretext tasks and MAML learn from: the train split and the unlabelled pool."""
+    return data.subset(np.isin(data.splits, LABEL_FREE_SPLITS))
+
+
 def load_splits(splits_dir: str | Path) -> PatchData:
-    """All patches of a split folder with their split (train / val / test) from its manifest."""
+    """All patches of a split folder with their split (train / val / test, or unlabelled) from its manifest."""
     splits_dir = Path(splits_dir)
     manifest_path = splits_dir / "manifest.csv"
     if not manifest_path.is_file():

@@ -435,7 +435,8 @@ def test_detect_config_validates_through_params():
     assert "detect.nms_iou" in str(e.value) and "detect.batch_size" in str(e.value)
 
 
-def test_prelabel_backend_detector_labels_the_balls_a_trained_model_finds(trained, tmp_path, monkeypatch):
+def test_prelabel_backend_detector_labels_the_balls_a_trained_model_finds(trained, tmp_path, monkeypatch,
+                                                                           capsys):
     """Model in the loop: `prelabel --backend detector --weights MODEL` over a frames store gives
     ball rows at the balls, with their circles, named by the weights' hash."""
     from pipeline.cli import main
@@ -451,16 +452,24 @@ def test_prelabel_backend_detector_labels_the_balls_a_trained_model_finds(traine
         cv2.imwrite(str(folder / f"a{i}.png"), cv2.cvtColor(make_frame(i), cv2.COLOR_RGB2BGR))
     extract([folder], tmp_path / "frames", ExtractConfig(), progress=False)
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "params.yaml").write_text("detect: {proposals: classical}\npatches: {ball_share: 0.5}\n"
-                                          "prelabel: {score_threshold: 0.5}\n")
+    # Detect's learned proposer is trained after prelabel, from its labels: prelabel's own candidates (classical).
+    (tmp_path / "params.yaml").write_text("detect: {proposals: learned, proposer: later.pt}\n"
+                                          "patches: {ball_share: 0.5}\nprelabel: {score_threshold: 0.5}\n")
     assert main(["--quiet", "prelabel", "--frames", "frames", "--out", "pseudo.parquet", "--backend", "detector",
                  "--weights", "model.pt"]) == 0
     labels = store.read_table(tmp_path / "pseudo.parquet", schema.LABELS)
     assert set(labels["cls"]) == {"ball"} and labels["frame_id"].nunique() == 3
     assert set(labels["backend"]) == {"detector"} and labels["backend_version"].str.startswith("model.pt ").all()
+    assert labels["backend_version"].str.endswith("classical candidates").all()
     best = labels.sort_values("score").groupby("frame_id").tail(1)
     assert (np.hypot(best["cx"] - BALL[0], best["cy"] - BALL[1]) < BALL[2]).all()
     assert (labels["score"] >= 0.5).all()
     assert main(["--quiet", "prelabel", "--frames", "frames", "--out", "x.parquet", "--backend", "detector",
                  "--weights", "absent.onnx"]) == 1
+    (tmp_path / "params.yaml").write_text("detect: {proposals: learned, proposer: later.pt}\n"
+                                          "patches: {ball_share: 0.5}\nprelabel: {proposals: learned}\n")
+    capsys.readouterr()
+    assert main(["--quiet", "prelabel", "--frames", "frames", "--out", "x.parquet", "--backend", "detector",
+                 "--weights", "model.pt"]) == 1
+    assert "later.pt" in capsys.readouterr().err
     assert not (tmp_path / "x.parquet").exists()

@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 from synthetic import synthetic_splits
 
@@ -20,7 +21,7 @@ from pipeline.models import ModelConfig, load_checkpoint
 from pipeline.patchset import PatchesConfig
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.labels import RefineConfig
-from pipeline.study import HardNegativesConfig
+from pipeline.study import HardNegativesConfig, label_free_pool, load_splits
 from pipeline.training import TrainConfig
 
 FAST = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=3)
@@ -79,6 +80,26 @@ def test_the_final_model_learns_from_every_final_split(study, tmp_path):
     assert run.name == "final" and ckpt.extra["splits"] == ["train", "val", "test"]
     assert only_train["splits"] == ["train"] and run.train_patches == 96 > only_train["train_patches"]
     assert FinetuneConfig(final_splits=["val", "test"]).validate()[0].startswith("final_splits: the train split")
+
+
+def test_the_unlabelled_pool_is_pretrained_on_and_never_fine_tuned_on(tmp_path):
+    splits = synthetic_splits(tmp_path / "splits", n=96)
+    manifest = pd.read_csv(splits / "manifest.csv")
+    train = manifest.index[manifest["split"] == "train"]
+    pool = train[(np.arange(len(train)) // 2) % 2 == 0]  # whole (ball, no-ball) pairs: both classes stay in train
+    manifest.loc[pool, "split"] = "unlabelled"
+    manifest.to_csv(splits / "manifest.csv", index=False)
+    counts = manifest["split"].value_counts()
+    assert len(label_free_pool(load_splits(splits))) == counts["train"] + counts["unlabelled"]
+    result = pretrain(splits, "edge", tmp_path / "edge.pt", tmp_path / "edge.csv", tmp_path / "edge.png",
+                      PretrainConfig(task="edge", train=FAST), progress=False)
+    assert result.train_patches == counts["train"] + counts["unlabelled"] and result.val_patches == counts["val"]
+    config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[1.0])
+    [run] = finetune(splits, "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(), progress=False)
+    [final] = finetune(splits, "random", 0, tmp_path / "f", tmp_path / "c", config, FAST, ModelConfig(),
+                       progress=False, final=True)
+    assert run.train_patches == counts["train"]
+    assert final.train_patches == counts["train"] + counts["val"] + counts["test"]
 
 
 def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):

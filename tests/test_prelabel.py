@@ -13,7 +13,8 @@ from pipeline.errors import InputError, ParamsError
 from pipeline.extract import extract
 from pipeline.frames import ExtractConfig
 from pipeline.params import build
-from pipeline.prelabel import PrelabelConfig, ball_quality, prelabel, write_report
+from pipeline.labelers.base import Detection
+from pipeline.prelabel import PrelabelConfig, ball_quality, label_frames, prelabel, write_report
 from pipeline.store import FramesStore, read_table
 
 
@@ -74,3 +75,22 @@ def test_bad_settings_and_inputs(tmp_path, frames):
         prelabel(frames, tmp_path / "l.parquet", PrelabelConfig(backend="labels", labels_path=str(tmp_path / "x")),
                  progress=False)
     assert not (tmp_path / "l.parquet").exists()
+
+
+def test_label_frames_labels_in_batches_and_thresholds():
+    class Counting:
+        name, version = "counting", "v1"
+
+        def __init__(self):
+            self.batches = []
+
+        def label(self, frames):
+            self.batches.append(len(frames))
+            return [[Detection("ball", 1, 1, 9, 9, 0.1 * int(meta["frame_id"][1:]))] for meta, _ in frames]
+
+    labeller, done = Counting(), []
+    frames = [({"frame_id": f"f{i}"}, np.zeros((8, 8, 3), np.uint8)) for i in range(7)]
+    table = label_frames(labeller, iter(frames), PrelabelConfig(batch_size=3, score_threshold=0.35), done.append)
+    assert labeller.batches == [3, 3, 1] and done == [3, 3, 1]
+    assert table["frame_id"].tolist() == ["f4", "f5", "f6"] and list(table.columns) == schema.LABELS.names
+    assert set(table["origin"]) == {"pseudo"} and (table["cx"] == 5).all()

@@ -80,3 +80,41 @@ def test_fractions_are_checked():
         build(SplitConfig, {"fractions": {"train": 0.8, "val": 0.15, "test": 0.15}}, "split")
     with pytest.raises(ParamsError, match="group_by: must be one of"):
         build(SplitConfig, {"group_by": "log"}, "split")
+
+
+def test_unreviewed_frames_form_the_unlabelled_pool_and_never_reach_val_or_test():
+    """Reviewed frames alone decide the split; an unreviewed frame joins the unlabelled pool where
+    its recording is train or holds no reviewed frame, and is left out where it is val or test."""
+    patches, index = _patches(6)
+    # Frame 2 of every log unreviewed, and every frame of two more logs (no reviewed frame at all).
+    extra, extra_index = _patches(1)
+    extra = extra.assign(frame_id=extra["frame_id"].str.replace("_log0", "_pool"),
+                         patch_id=extra["patch_id"].str.replace("_log0", "_pool"), label=1)
+    extra_index = extra_index.assign(frame_id=extra_index["frame_id"].str.replace("_log0", "_pool"),
+                                     source=extra_index["source"].str.replace("_log0", "_pool"))
+    unreviewed = {f for f in index["frame_id"] if f.endswith("_000002")} | set(extra_index["frame_id"])
+    alone = split_patches(patches[~patches["frame_id"].isin(unreviewed)], index, SplitConfig())
+    split_of_group = dict(zip(alone.manifest["group"], alone.manifest["split"]))
+
+    result = split_patches(pd.concat([patches, extra]), pd.concat([index, extra_index]), SplitConfig(),
+                           frozenset(unreviewed))
+    manifest = result.manifest.set_index("patch_id")
+    for row in manifest.itertuples():
+        if row.frame_id in unreviewed:
+            assert row.split == "unlabelled"
+            assert row.group.endswith("_pool") or split_of_group[row.group] == "train"
+        else:
+            assert row.split == split_of_group[row.group]
+    left_out = [p for p, f in zip(patches["patch_id"], patches["frame_id"])
+                if f in unreviewed and split_of_group[f.rsplit("_upper", 1)[0]] in ("val", "test")]
+    assert left_out and not manifest.index.isin(left_out).any()
+    assert len(manifest) == len(patches) + len(extra) - len(left_out)
+    left_out_frames = {p.rsplit("_", 1)[0] for p in left_out}
+    assert result.summary["splits"]["unlabelled"]["frames"] == len(unreviewed) - len(left_out_frames)
+    assert result.summary["unreviewed_left_out"] == {"patches": len(left_out), "frames": len(left_out_frames)}
+
+
+def test_a_split_of_unreviewed_frames_only_is_a_clear_error():
+    patches, index = _patches(3)
+    with pytest.raises(PipelineError, match="no patches of reviewed frames"):
+        split_patches(patches, index, SplitConfig(), frozenset(index["frame_id"]))

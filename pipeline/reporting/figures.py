@@ -61,29 +61,33 @@ def plot_val_loss(curves: pd.DataFrame, path: Path, fraction: str) -> None:
     plots.save(fig, path)
 
 
-def plot_label_efficiency(eff: pd.DataFrame, path: Path) -> None:
+def plot_label_efficiency(eff: pd.DataFrame, path: Path, x: str = "fraction",
+                          xlabel: str = "labelled fraction of the train split",
+                          title: str = "Label efficiency (mean and 95% interval over seeds, clipped to [0, 1])") -> None:
+    """F1 and mAP@0.70-0.95 per init against ``x`` (a column of ``eff``: the label fraction, or
+    the labelled frames), on a log axis."""
     from pipeline import plots
 
     fig, axes = plots.plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
     inits = order_inits(eff["init"].unique())
     for ax, m, label in ((axes[0], "f1", "test F1"), (axes[1], "map_70_95", "test mAP@0.70–0.95")):
         for k, init in enumerate(inits):
-            g = eff[eff["init"] == init].sort_values("fraction")
-            x = g["fraction"].to_numpy() * (1 + 0.03 * (k - (len(inits) - 1) / 2))  # keep bars apart
+            g = eff[eff["init"] == init].sort_values(x)
+            xs = g[x].to_numpy(float) * (1 + 0.03 * (k - (len(inits) - 1) / 2))  # keep bars apart
             y = g[m].to_numpy()
             lo, hi = g[f"{m}_lo"].to_numpy(), g[f"{m}_hi"].to_numpy()
             err = _yerr(y, lo, hi)
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color=colour(init, inits), label=init_name(init))
-        if len(eff) and eff["fraction"].min() > 0:
+            ax.errorbar(xs, y, yerr=err, marker="o", capsize=3, color=colour(init, inits), label=init_name(init))
+        if len(eff) and eff[x].min() > 0:
             ax.set_xscale("log")
-        ax.set_xlabel("labelled fraction of the train split")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         if inits:
             ax.legend(fontsize=8)
         else:
             _no_data(ax)
         ax.set_ylim(0, 1.02)
-    fig.suptitle("Label efficiency (mean and 95% interval over seeds, clipped to [0, 1])")
+    fig.suptitle(title)
     plots.save(fig, path)
 
 
