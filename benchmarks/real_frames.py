@@ -3,7 +3,8 @@
     python benchmarks/real_frames.py [--data ../shared/data/spl-roboeireann] [--folds 5] [--seeds 0 1]
                                      [-S section.key=value ...] [--no-reference] [--no-detect]
                                      [--candidates-only] [--published DIR | --no-published]
-                                     [--published-only]
+                                     [--published-only] [--inits random edge ... spqr]
+                                     [--fractions 0.1 0.25 1.0 [--curve PNG]]
 
 Grouped k-fold over the labelled frames (grouped by sequence, the image name without its trailing
 number: no sequence is in both the training and the test frames of a fold). Per fold and seed,
@@ -30,6 +31,15 @@ in the same run:
 * **pipeline NAME** (``--variant NAME SECTION.KEY=VALUE ...``): the recipe with those overrides
   on top, e.g. ``--variant grey pretext.model.input=grey``; compared with the recipe per fold and
   seed.
+
+* **label efficiency** (``--fractions``): per fold, that fraction of the training sequences is
+  labelled (nested sets: a prefix of one seeded order) and the other training frames are the
+  unlabelled pool, pseudo-labelled as stage ``prelabel`` labels them (the few-labels recipe,
+  ``FEW_LABELS``: SPQR's published model, which needs no labels of the team's). The pretext tasks
+  and MAML learn from the labelled and the unlabelled patches; the proposer, fine-tuning, its val
+  split and the hard negatives from the labelled frames only. Each row is ``NAME @FRACTION``;
+  the differences to random pair the same fold, seed and fraction; ``--curve`` is the PNG of F1
+  and mAP against the labelled frames, one line per init (SPQR's published model flat).
 
 All are scored on the test frames' patches cut with one fixed protocol (``protocol_patches``:
 per ball two windows of side 1.2-2x its diameter, centre shifted up to 0.2 side; per frame
@@ -61,6 +71,7 @@ import sys
 import tempfile
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +101,13 @@ from pipeline.models import BallDetector, load_checkpoint, load_into_detector, l
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
+from pipeline.prelabel import PrelabelConfig, label_frames, make_labeller  # noqa: E402
 from pipeline.patchset import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals  # noqa: E402
 from pipeline.proposer import coverage, frame_circles, train_proposer  # noqa: E402
 from pipeline.proposer import load_config as proposer_config  # noqa: E402
+from pipeline.reporting.figures import plot_label_efficiency  # noqa: E402
+from pipeline.schema import UNLABELLED  # noqa: E402
 from pipeline.pretrain import load_config as pretrain_config  # noqa: E402
 from pipeline.pretrain import pretrain  # noqa: E402
 from pipeline.split import SplitConfig, assign, group_keys  # noqa: E402
@@ -107,6 +121,8 @@ DEFAULT_PUBLISHED = ROOT.parent / "shared" / "models" / "spqr-2024"
 PATCH = 32
 # What the README's recipe for real images sets on top of params.yaml (the demo's budget is smaller).
 REAL_RECIPE = ("finetune.train.steps=1500", "maml.holdout=[]")
+# What the README's few-labels recipe sets on top (and prelabel.weights: the published model's folder).
+FEW_LABELS = ("prelabel.backend=detector", "refine.keep_unreviewed=true")
 PATCH_METRICS = ("accuracy", "precision", "recall", "f1", "iou", "ap50", "map_70_95")
 FRAME_METRICS = ("frame_ap50", "frame_map_70_95", "prelabel_f1")
 
@@ -243,9 +259,11 @@ def _set(params: dict, override: str) -> None:
     node[last] = yaml.safe_load(value)
 
 
-def fold_data(params_path: Path, train_ids, frames, index, labels, groups) -> tuple[pd.DataFrame, PatchData]:
+def fold_data(params_path: Path, train_ids, frames, index, labels, groups,
+              unlabelled: frozenset[str] = frozenset()) -> tuple[pd.DataFrame, PatchData]:
     """The patches of a fold's training frames as the patches and split stages cut and deal
-    them: (the cut table, PatchData with a train / val split by whole sequences)."""
+    them: (the cut table, PatchData with a train / val split by whole sequences). ``unlabelled``:
+    frames whose rows in ``labels`` are pseudo-labels, the unlabelled pool (split ``unlabelled``)."""
     patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
     split_config = build(SplitConfig, load_section(params_path, "split"), "split")
     by_frame, robots = frame_balls(labels), frame_robots(labels)
@@ -255,20 +273,41 @@ def fold_data(params_path: Path, train_ids, frames, index, labels, groups) -> tu
         m = {**meta.loc[frame_id].to_dict(), "frame_id": frame_id}
         balls, origins = by_frame.get(frame_id, (np.zeros((0, 7)), []))
         rng = np.random.default_rng(np.random.SeedSequence([patches_config.seed, *frame_id.encode()]))
-        rows += cut_frame(m, frames[frame_id], balls, origins, patches_config, rng, "refined",
-                          robots.get(frame_id))
+        rows += cut_frame(m, frames[frame_id], balls, origins, patches_config, rng,
+                          "pseudo" if frame_id in unlabelled else "refined", robots.get(frame_id))
     table = pd.DataFrame(rows)
     # Whole sequences to train / val as the split stage deals them (its test share goes to train here:
     # the fold's test frames are the test set).
     per = table.assign(group=table["frame_id"].map(groups), condition="unknown")
-    counts = per.groupby("group")["label"].agg(positives="sum", count="size")
+    pooled = per["frame_id"].isin(unlabelled).to_numpy()
+    counts = per[~pooled].groupby("group")["label"].agg(positives="sum", count="size")
     group_table = pd.DataFrame({"group": counts.index, "condition": "unknown", "positives": counts["positives"],
                                 "negatives": counts["count"] - counts["positives"]}).reset_index(drop=True)
     fractions = split_config.fractions
     val_share = fractions["val"] / (fractions["train"] + fractions["val"])
     split_of = assign(group_table, {"train": 1 - val_share, "val": val_share, "test": 0.0}, split_config.seed)
-    splits = per["group"].map(lambda g: "val" if split_of[g] == "val" else "train").to_numpy()
+    splits = per["group"].map(lambda g: "val" if split_of.get(g) == "val" else "train").to_numpy()
+    splits[pooled] = UNLABELLED
     return table, PatchData.from_table(table, splits)
+
+
+def labelled_sequences(train_ids, groups: dict[str, str], fraction: float, seed: int) -> set[str]:
+    """The training sequences that are labelled at ``fraction``: a prefix of one seeded order of
+    the fold's sequences, so a smaller fraction's set lies inside a larger one's (at least two: a
+    train and a val sequence)."""
+    names = sorted({groups[f] for f in train_ids})
+    order = np.random.default_rng(seed).permutation(len(names))
+    n = min(len(names), max(2, math.ceil(fraction * len(names) - 1e-9)))
+    return {names[i] for i in order[:n]}
+
+
+def pseudo_labels(params_path: Path, frames, frame_ids, ball_share: float) -> pd.DataFrame:
+    """The ``prelabel`` section's pseudo-labels of ``frame_ids`` (origin pseudo), as stage prelabel
+    labels a frame (its ``proposals``: the fold's proposer is trained after it, from its labels)."""
+    config = build(PrelabelConfig, load_section(params_path, "prelabel"), "prelabel")
+    detect = replace(build(DetectConfig, load_section(params_path, "detect"), "detect"), proposals=config.proposals)
+    labeller = make_labeller(config, detect, ball_share)
+    return label_frames(labeller, (({"frame_id": f}, frames[f]) for f in frame_ids), config)
 
 
 def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frames, labels, out: Path,
@@ -349,7 +388,8 @@ def pipeline_recipe(params_path: Path, data: PatchData, init: str, seed: int, pr
     ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.FINAL}.pt")
     detector = BallDetector(ckpt.config)
     load_into_detector(detector, ckpt)
-    return detector, int(data.labels.sum()), len(data)
+    labelled = data.subset(data.splits != UNLABELLED)
+    return detector, int(labelled.labels.sum()), len(labelled)
 
 
 # ------------------------------------------------------------------------------------ the plain reference
@@ -428,21 +468,55 @@ def reference_recipe(train_ids, frames, labels, seed: int, epochs: int = 30, bat
 
 
 # ------------------------------------------------------------------------------------ the run
+def _recipes(table: pd.DataFrame):
+    """(label, rows) of each recipe and label fraction, in the order they ran; the fraction in the
+    label only where several ran."""
+    several = table["fraction"].nunique() > 1
+    for (recipe, fraction), part in table.groupby(["recipe", "fraction"], sort=False, dropna=False):
+        name = recipe if not several or np.isnan(fraction) else f"{recipe} @{fraction:g}"
+        yield name, part
+
+
 def summary_table(rows: list[dict]) -> str:
     table = pd.DataFrame(rows)
     columns = [c for c in (*PATCH_METRICS, *FRAME_METRICS) if c in table]
-    lines = ["| recipe | runs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
-    for recipe, part in table.groupby("recipe", sort=False):
+    lines = ["| recipe | runs | labelled frames | " + " | ".join(columns) + " |", "|---|---|---|" + "---|" * len(columns)]
+    for recipe, part in _recipes(table):
         cells = [f"{part[c].mean():.3f} ± {part[c].std(ddof=1) if len(part) > 1 else 0:.3f}" for c in columns]
-        lines.append(f"| {recipe} | {len(part)} | " + " | ".join(cells) + " |")
+        frames = "–" if part["labelled_frames"].eq(0).all() else f"{part['labelled_frames'].mean():.0f}"
+        lines.append(f"| {recipe} | {len(part)} | {frames} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def radius_table(pooled: dict[tuple[str, int], list], labels: pd.DataFrame) -> str:
+def efficiency_table(rows: list[dict]) -> pd.DataFrame:
+    """Per init and fraction: mean labelled frames, F1 and mAP@.70-.95 with their 95% intervals
+    over folds and seeds (``plot_label_efficiency``'s table); SPQR's published model as a flat line."""
+    table = pd.DataFrame(rows)
+    table = table[table["recipe"].str.startswith("pipeline") | (table["recipe"] == "spqr published")]
+    fractions = sorted(table["fraction"].dropna().unique())
+    out = []
+    for recipe, part in table.groupby("recipe", sort=False):
+        init = recipe.removeprefix("pipeline").strip() or finetune_stage.RANDOM
+        for fraction in fractions:
+            mine = part if recipe == "spqr published" else part[part["fraction"] == fraction]
+            if mine.empty:
+                continue
+            row = {"init": init, "fraction": fraction, "n": len(mine),
+                   "labelled_frames": table.loc[table["fraction"] == fraction, "labelled_frames"].mean()}
+            for m in ("f1", "map_70_95"):
+                iv = metrics.interval(mine[m].tolist())
+                row[m], row[f"{m}_lo"], row[f"{m}_hi"] = iv["mean"], iv["lo"], iv["hi"]
+            out.append(row)
+    return pd.DataFrame(out)
+
+
+def radius_table(pooled: dict[tuple[str, int, float], list], labels: pd.DataFrame) -> str:
     """Full-frame AP per radius bin of each recipe over all test folds together (mean over seeds):
     a fold holds too few far balls for an AP of its own."""
     per_recipe: dict[str, list[dict]] = {}
-    for (recipe, _), folds in pooled.items():
+    several = len({fraction for _, _, fraction in pooled if not np.isnan(fraction)}) > 1
+    for (recipe, _, fraction), folds in pooled.items():
+        recipe = recipe if not several or np.isnan(fraction) else f"{recipe} @{fraction:g}"
         ids = [f for test_ids, _ in folds for f in test_ids]
         detections = pd.concat([d for _, d in folds], ignore_index=True)
         per_recipe.setdefault(recipe, []).append(frame_ap(detections, labels[labels["frame_id"].isin(ids)],
@@ -457,16 +531,17 @@ def radius_table(pooled: dict[tuple[str, int], list], labels: pd.DataFrame) -> s
 
 
 def versus_recipe(rows: list[dict]) -> str:
-    """Each initialisation or variant minus the recipe (random init) on the same fold and seed: mean
-    ± 95% half-width over the pairs; † where the interval excludes 0 (a difference beyond the
-    fold-and-seed spread)."""
+    """Each initialisation or variant minus the recipe (random init) on the same fold, seed and label
+    fraction: mean ± 95% half-width over the pairs; † where the interval excludes 0 (a difference
+    beyond the fold-and-seed spread)."""
     table = pd.DataFrame(rows)
     table = table[table["recipe"].str.startswith("pipeline")]
-    base = table[table["recipe"] == "pipeline"].set_index(["fold", "seed"])
+    keys = ["fold", "seed", "fraction"]
+    base = table[table["recipe"] == "pipeline"].set_index(keys)
     columns = [c for c in ("f1", "iou", "map_70_95", *FRAME_METRICS) if c in table]
     lines = ["| init or variant − recipe | pairs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
-    for recipe, part in table[table["recipe"] != "pipeline"].groupby("recipe", sort=False):
-        diff = part.set_index(["fold", "seed"])[columns] - base.loc[part.set_index(["fold", "seed"]).index, columns]
+    for recipe, part in _recipes(table[table["recipe"] != "pipeline"]):
+        diff = part.set_index(keys)[columns] - base.loc[part.set_index(keys).index, columns]
         cells = []
         for c in columns:
             iv = metrics.interval(diff[c].tolist())  # the study's own t-interval (pipeline.metrics)
@@ -484,8 +559,17 @@ def main(argv=None) -> int:
                         help="override a setting of params.yaml for the pipeline's recipe (repeatable)")
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--only-folds", type=int, nargs="*", help="run these folds (0-based) of --folds only")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
-                        help="training seeds of both recipes: the spread is over folds and seeds")
+    parser.add_argument("--seeds", type=int, nargs="+",
+                        help="training seeds of both recipes: the spread is over folds and seeds (default 0 1; "
+                             "0 with --fractions)")
+    parser.add_argument("--fractions", type=float, nargs="+", metavar="F",
+                        help="label efficiency: per fold, this fraction of the training sequences is labelled (nested "
+                             "sets) and the rest are unlabelled frames, pseudo-labelled by the prelabel section (the "
+                             f"few-labels recipe: {' '.join(FEW_LABELS)} --published), which the pretext tasks and "
+                             "MAML learn from; fine-tuning, its val split and the hard negatives use the labelled "
+                             "ones only")
+    parser.add_argument("--curve", type=Path, default=Path("label_efficiency.png"),
+                        help="with --fractions: the label-efficiency curve (F1 and mAP per init) as a PNG")
     parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")
     parser.add_argument("--inits", nargs="+", default=[finetune_stage.RANDOM], metavar="INIT",
                         help="initialisations of the pipeline's recipe: random and any of the pretext tasks, maml "
@@ -521,10 +605,16 @@ def main(argv=None) -> int:
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
+    fractions = sorted(set(args.fractions or [1.0]))
+    if not all(0 < f <= 1 for f in fractions):
+        parser.error(f"--fractions: each in (0, 1], got {fractions}")
+    seeds = args.seeds or ([0] if args.fractions else [0, 1])
+    recipe = (*REAL_RECIPE, *(FEW_LABELS + (f"prelabel.weights={args.published}",) if fractions[0] < 1 else ()),
+              *args.set)
     with tempfile.TemporaryDirectory() as tmp:
         params_path = Path(tmp) / "params.yaml"
         params = yaml.safe_load(args.params.read_text())
-        for override in (*REAL_RECIPE, *args.set):
+        for override in recipe:
             _set(params, override)
         params_path.write_text(yaml.safe_dump(params))
         variants = {}  # name -> its params file
@@ -548,7 +638,9 @@ def main(argv=None) -> int:
         print(f"{len(frames)} frames, {int((labels['cls'] == 'ball').sum())} balls, {len(set(groups.values()))} "
               f"sequences; {args.folds} grouped folds of {[len(f) for f in folds]} test frames "
               f"(loaded in {time.perf_counter() - started:.0f} s)")
-        print("pipeline recipe: params.yaml with " + ", ".join((*REAL_RECIPE, *args.set)))
+        print("pipeline recipe: params.yaml with " + ", ".join(recipe))
+        prelabel_section = load_section(params_path, "prelabel")
+        prelabel_name = f"{prelabel_section.get('backend')} {Path(str(prelabel_section.get('weights'))).name}"
         for name, *overrides in args.variant:
             print(f"pipeline {name}: the recipe with " + ", ".join(overrides))
         rows = []
@@ -558,74 +650,99 @@ def main(argv=None) -> int:
                 continue
             train_ids = [f for f in index["frame_id"] if f not in set(test_ids)]
             patches = protocol_patches(frames, labels, test_ids, seed=12345)
-            table, data = fold_data(params_path, train_ids, frames, index, labels, groups)
-            generator = None
-            if not args.no_detect:
+            # Pseudo-labels of the fold's training frames, once: each fraction takes those of its unlabelled ones.
+            pseudo = None
+            if any(f < 1 for f in fractions):
                 t0 = time.perf_counter()
-                proposer = fold_proposer(params_path, table, data, frames, labels, Path(tmp) / f"fold{k}-proposer.pt",
-                                         args.proposer_cache)
-                learned = LearnedProposals(proposer, detect_config.learned_scales, detect_config.max_candidates,
-                                           ball_share)
-                classical = ClassicalProposals(detect_config.classical_scales, detect_config.max_candidates,
-                                               ball_share)
-                for name, g in (("learned", learned), ("classical", classical)):
-                    c = coverage(g, ((f, frames[f]) for f in test_ids), frame_circles(labels), shares)
-                    coverage_rows.append({"generator": name, "fold": k, **c})
-                    print(f"fold {k} {name} candidates: coverage {c['coverage']:.3f} of {c['balls']} balls, "
-                          f"{c['windows_per_frame']:.1f} windows a frame", flush=True)
-                print(f"fold {k} proposer trained in {time.perf_counter() - t0:.0f} s", flush=True)
-                generator = learned if detect_config.proposals == "learned" else None
-            # The final stage's hard-negative rounds mine the fold's training frames, with the fold's candidates.
-            miner = frame_miner(lambda ids=train_ids: ((f, frames[f]) for f in ids),
-                                labels[labels["frame_id"].isin(train_ids)], detect_config, patches_config,
-                                hard_negatives, generator or ClassicalProposals(detect_config.classical_scales,
-                                                                                detect_config.max_candidates,
-                                                                                ball_share))
-            def record(name: str, seed: int, scorer, label: str, k=k, test_ids=test_ids, patches=patches,
-                       generator=generator) -> None:
-                """Score ``scorer`` on the fold's test patches and frames; keep and print its row."""
-                result, detections = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
-                                           not args.no_detect, generator, prelabel_threshold)
-                if detections is not None:
-                    pooled.setdefault((name, seed), []).append((test_ids, detections))
-                rows.append({"recipe": name, "fold": k, "seed": seed, **result})
-                cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
-                print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} balls]",
-                      flush=True)
-
-            if published is not None:
-                record("spqr published", 0, published, "spqr published (as it is)")
-            if args.published_only:
-                continue
-            pretext_dir = Path(tmp) / f"fold{k}-pretext"
-            pretext_dir.mkdir()
-            for init in args.inits:
-                t0 = time.perf_counter()
-                initialisation(params_path, init, table, data, pretext_dir, args.published)
-                if init != finetune_stage.RANDOM:
-                    print(f"fold {k} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
-            for seed in [] if args.candidates_only else args.seeds:
-                recipes = [("pipeline" if init == finetune_stage.RANDOM else f"pipeline {init}",
-                            lambda s=seed, k=k, i=init, m=miner: pipeline_recipe(
-                                params_path, data, i, s, pretext_dir, Path(tmp) / f"fold{k}-{i}-{s}", m))
-                           for init in args.inits]
-                recipes += [(f"pipeline {name}", lambda s=seed, k=k, n=name, v=varied, m=miner: pipeline_recipe(
-                    v, data, finetune_stage.RANDOM, s, pretext_dir, Path(tmp) / f"fold{k}-{n}-{s}", m))
-                    for name, varied in variants.items()]
-                if not args.no_reference:
-                    recipes.append(("reference", lambda s=seed: reference_recipe(train_ids, frames, labels, s)))
-                for name, train in recipes:
+                pseudo = pseudo_labels(params_path, frames, train_ids, ball_share)
+                print(f"fold {k} pseudo-labels of {len(train_ids)} training frames ({prelabel_name}): "
+                      f"{int((pseudo['cls'] == 'ball').sum())} balls in {time.perf_counter() - t0:.0f} s", flush=True)
+            for fraction in fractions:
+                labelled = labelled_sequences(train_ids, groups, fraction, seed=k)
+                labelled_ids = [f for f in train_ids if groups[f] in labelled]
+                pool = frozenset(train_ids) - set(labelled_ids)
+                refined = labels[labels["frame_id"].isin(labelled_ids)]
+                fold_labels = refined if not pool else pd.concat([refined, pseudo[pseudo["frame_id"].isin(pool)]],
+                                                                 ignore_index=True)
+                at = "" if fractions == [1.0] else f" @{fraction:g}"
+                if at:
+                    print(f"fold {k}{at}: {len(labelled)} labelled sequences, {len(labelled_ids)} labelled frames, "
+                          f"{len(pool)} unlabelled", flush=True)
+                table, data = fold_data(params_path, train_ids, frames, index, fold_labels, groups, pool)
+                generator = None
+                if not args.no_detect:
                     t0 = time.perf_counter()
-                    model, balls, n = train()
-                    seconds = time.perf_counter() - t0
-                    scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
-                    record(name, seed, scorer, f"seed {seed} {name:9s} ({n} train patches, {balls} balls, "
-                                               f"{seconds:.0f} s)")
-                    if args.spqr_files and isinstance(model, BallDetector) and not robot_problems(model.config):
-                        folder = Path(tmp) / f"fold{k}-{name.replace(' ', '-')}-{seed}-spqr-files"
-                        write_spqr_folder(model, folder, seed=seed)
-                        record(f"{name} spqr-files", seed, SpqrScorer(SpqrModel(folder)),
-                               f"seed {seed} {name} as SPQR's three ONNX files (ONNX Runtime, grey float 0..255)")
+                    proposer = fold_proposer(params_path, table, data, frames, fold_labels,
+                                             Path(tmp) / f"fold{k}-{fraction:g}-proposer.pt", args.proposer_cache)
+                    learned = LearnedProposals(proposer, detect_config.learned_scales, detect_config.max_candidates,
+                                               ball_share)
+                    classical = ClassicalProposals(detect_config.classical_scales, detect_config.max_candidates,
+                                                   ball_share)
+                    for name, g in (("learned", learned), ("classical", classical)):
+                        if name == "classical" and fraction != fractions[-1]:
+                            continue  # needs no labels: once a fold
+                        c = coverage(g, ((f, frames[f]) for f in test_ids), frame_circles(labels), shares)
+                        coverage_rows.append({"generator": name + at if name == "learned" else name, "fold": k, **c})
+                        print(f"fold {k}{at} {name} candidates: coverage {c['coverage']:.3f} of {c['balls']} balls, "
+                              f"{c['windows_per_frame']:.1f} windows a frame", flush=True)
+                    print(f"fold {k}{at} proposer trained in {time.perf_counter() - t0:.0f} s", flush=True)
+                    generator = learned if detect_config.proposals == "learned" else None
+                # The final stage's hard-negative rounds mine the fold's labelled training frames, with its candidates.
+                miner = frame_miner(lambda ids=labelled_ids: ((f, frames[f]) for f in ids), refined, detect_config,
+                                    patches_config, hard_negatives,
+                                    generator or ClassicalProposals(detect_config.classical_scales,
+                                                                    detect_config.max_candidates, ball_share))
+
+                def record(name: str, seed: int, scorer, label: str, k=k, test_ids=test_ids, patches=patches,
+                           generator=generator, fraction=fraction, n_labelled=len(labelled_ids)) -> None:
+                    """Score ``scorer`` on the fold's test patches and frames; keep and print its row."""
+                    result, detections = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
+                                               not args.no_detect, generator, prelabel_threshold)
+                    if detections is not None:
+                        pooled.setdefault((name, seed, fraction), []).append((test_ids, detections))
+                    rows.append({"recipe": name, "fold": k, "seed": seed, "fraction": fraction,
+                                 "labelled_frames": n_labelled, **result})
+                    cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
+                    print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} "
+                          "balls]", flush=True)
+
+                if published is not None and fraction == fractions[-1]:
+                    record("spqr published", 0, published, "spqr published (as it is)", fraction=math.nan,
+                           n_labelled=0)
+                if args.published_only:
+                    continue
+                pretext_dir = Path(tmp) / f"fold{k}-{fraction:g}-pretext"
+                pretext_dir.mkdir()
+                for init in args.inits:
+                    t0 = time.perf_counter()
+                    initialisation(params_path, init, table, data, pretext_dir, args.published)
+                    if init != finetune_stage.RANDOM:
+                        print(f"fold {k}{at} {init} initialisation in {time.perf_counter() - t0:.0f} s", flush=True)
+                for seed in [] if args.candidates_only else seeds:
+                    run = Path(tmp) / f"fold{k}-{fraction:g}"
+                    recipes = [("pipeline" if init == finetune_stage.RANDOM else f"pipeline {init}",
+                                lambda s=seed, i=init, m=miner, d=data, p=pretext_dir, r=run: pipeline_recipe(
+                                    params_path, d, i, s, p, Path(f"{r}-{i}-{s}"), m))
+                               for init in args.inits]
+                    recipes += [(f"pipeline {name}", lambda s=seed, n=name, v=varied, m=miner, d=data, p=pretext_dir,
+                                 r=run: pipeline_recipe(v, d, finetune_stage.RANDOM, s, p, Path(f"{r}-{n}-{s}"), m))
+                                for name, varied in variants.items()]
+                    if not args.no_reference:
+                        recipes.append(("reference", lambda s=seed, ids=labelled_ids: reference_recipe(
+                            ids, frames, labels, s)))
+                    for name, train in recipes:
+                        t0 = time.perf_counter()
+                        model, balls, n = train()
+                        seconds = time.perf_counter() - t0
+                        scorer = TorchScorer(model) if isinstance(model, BallDetector) else ReferenceScorer(model)
+                        record(name, seed, scorer, f"seed {seed}{at} {name:9s} ({n} train patches, {balls} balls, "
+                                                   f"{seconds:.0f} s)")
+                        if args.spqr_files and isinstance(model, BallDetector) and not robot_problems(model.config):
+                            folder = Path(tmp) / f"fold{k}-{fraction:g}-{name.replace(' ', '-')}-{seed}-spqr-files"
+                            write_spqr_folder(model, folder, seed=seed)
+                            record(f"{name} spqr-files", seed, SpqrScorer(SpqrModel(folder)),
+                                   f"seed {seed}{at} {name} as SPQR's three ONNX files (ONNX Runtime, grey float "
+                                   "0..255)")
         print()
         if coverage_rows:
             print("Candidates on the test folds (a ball covered: a window holds its centre at a trained scale, "
@@ -641,6 +758,13 @@ def main(argv=None) -> int:
         if (len(args.inits) > 1 and finetune_stage.RANDOM in args.inits) or variants:
             print()
             print(versus_recipe(rows))
+        if args.fractions and rows:
+            eff = efficiency_table(rows)
+            plot_label_efficiency(eff, args.curve, x="labelled_frames",
+                                  xlabel="labelled training frames (mean over folds)",
+                                  title=f"{args.data.name}: label efficiency (mean and 95% interval over folds and "
+                                        "seeds; SPQR's published model flat)")
+            print(f"\nlabel-efficiency curve: {args.curve}")
         print(f"\n{time.perf_counter() - started:.0f} s in all")
     return 0
 
