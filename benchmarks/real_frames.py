@@ -101,6 +101,7 @@ from pipeline.models import BallDetector, load_checkpoint, load_into_detector, l
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
 from pipeline.params import build, load_section  # noqa: E402
+from pipeline.labelers.base import Labeller  # noqa: E402
 from pipeline.prelabel import PrelabelConfig, label_frames, make_labeller  # noqa: E402
 from pipeline.patchset import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
 from pipeline.proposals import ClassicalProposals, DetectConfig, LearnedProposals  # noqa: E402
@@ -301,13 +302,12 @@ def labelled_sequences(train_ids, groups: dict[str, str], fraction: float, seed:
     return {names[i] for i in order[:n]}
 
 
-def pseudo_labels(params_path: Path, frames, frame_ids, ball_share: float) -> pd.DataFrame:
-    """The ``prelabel`` section's pseudo-labels of ``frame_ids`` (origin pseudo), as stage prelabel
-    labels a frame (its ``proposals``: the fold's proposer is trained after it, from its labels)."""
+def prelabeller(params_path: Path, ball_share: float) -> tuple[PrelabelConfig, Labeller]:
+    """The ``prelabel`` section and its labeller, as stage prelabel builds them (its ``proposals``:
+    the fold's proposer is trained after it, from its labels)."""
     config = build(PrelabelConfig, load_section(params_path, "prelabel"), "prelabel")
     detect = replace(build(DetectConfig, load_section(params_path, "detect"), "detect"), proposals=config.proposals)
-    labeller = make_labeller(config, detect, ball_share)
-    return label_frames(labeller, (({"frame_id": f}, frames[f]) for f in frame_ids), config)
+    return config, make_labeller(config, detect, ball_share)
 
 
 def fold_proposer(params_path: Path, table: pd.DataFrame, data: PatchData, frames, labels, out: Path,
@@ -639,8 +639,8 @@ def main(argv=None) -> int:
               f"sequences; {args.folds} grouped folds of {[len(f) for f in folds]} test frames "
               f"(loaded in {time.perf_counter() - started:.0f} s)")
         print("pipeline recipe: params.yaml with " + ", ".join(recipe))
-        prelabel_section = load_section(params_path, "prelabel")
-        prelabel_name = f"{prelabel_section.get('backend')} {Path(str(prelabel_section.get('weights'))).name}"
+        labelling = prelabeller(params_path, ball_share) if fractions[0] < 1 else None  # once: it loads its weights
+        prelabel_name = "" if labelling is None else f"{labelling[0].backend} {Path(labelling[0].weights).name}"
         for name, *overrides in args.variant:
             print(f"pipeline {name}: the recipe with " + ", ".join(overrides))
         rows = []
@@ -652,9 +652,9 @@ def main(argv=None) -> int:
             patches = protocol_patches(frames, labels, test_ids, seed=12345)
             # Pseudo-labels of the fold's training frames, once: each fraction takes those of its unlabelled ones.
             pseudo = None
-            if any(f < 1 for f in fractions):
+            if labelling is not None:
                 t0 = time.perf_counter()
-                pseudo = pseudo_labels(params_path, frames, train_ids, ball_share)
+                pseudo = label_frames(labelling[1], (({"frame_id": f}, frames[f]) for f in train_ids), labelling[0])
                 print(f"fold {k} pseudo-labels of {len(train_ids)} training frames ({prelabel_name}): "
                       f"{int((pseudo['cls'] == 'ball').sum())} balls in {time.perf_counter() - t0:.0f} s", flush=True)
             for fraction in fractions:
