@@ -125,6 +125,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   reg_weight: 10.0       # (x, y, r) L1 against the BCE: circle IoU and mAP rise with it (benchmarks/real_frames.py)
   ball_weight: 1.0       # BCE weight of ball patches against no-ball ones
   final_splits: [train, val, test]   # stage final: the deployed model, the chosen init and seed trained on these
+  pseudo_labels: true    # the unlabelled pool (refine.keep_unreviewed) trains beside the refined patches: self-training
   # Stage final, then: rounds of detect on those frames, its wrong detections >= threshold as no-ball
   # patches (per_frame strongest a frame), and the model trained again from its initialisation on
   # everything (pipeline/hard_negatives.py).
@@ -137,7 +138,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
 
 proposer:                # the network that proposes ball candidates on whole frames (detect.proposals: learned)
   input_size: [320, 240] # (width, height) every frame is resized to: a quarter of the upper camera
-  splits: [train]        # frames it learns from (every labelled ball); validated on val
+  splits: [train, unlabelled]   # frames it learns from (every labelled ball, pseudo-labels of the pool too); validated on val
   zoom: [0.3, 1.5]       # augmentation: zoom range; below 1 makes far balls of near ones
   reg_weight: 1.0        # L1 of centre offset and log radius against the focal loss
   train: {steps: 800, batch_size: 16, lr: 0.003, early_stopping: 0, keep: last, fused_kernels: false}

@@ -35,9 +35,10 @@ in the same run:
 * **label efficiency** (``--fractions``): per fold, that fraction of the training sequences is
   labelled (nested sets: a prefix of one seeded order) and the other training frames are the
   unlabelled pool, pseudo-labelled as stage ``prelabel`` labels them (the few-labels recipe,
-  ``FEW_LABELS``: SPQR's published model, which needs no labels of the team's). The pretext tasks
-  and MAML learn from the labelled and the unlabelled patches; the proposer, fine-tuning, its val
-  split and the hard negatives from the labelled frames only. Each row is ``NAME @FRACTION``;
+  ``FEW_LABELS``: SPQR's published model, which needs no labels of the team's). As the recipe's
+  stages do, the proposer, the pretext tasks, MAML and fine-tuning (``finetune.pseudo_labels``)
+  learn from the labelled and the pseudo-labelled frames; the val split and the hard negatives
+  from the labelled frames only. Each row is ``NAME @FRACTION``;
   the differences to random pair the same fold, seed and fraction; ``--curve`` is the PNG of F1
   and mAP against the labelled frames, one line per init (SPQR's published model flat).
 
@@ -362,15 +363,21 @@ def initialisation(params_path: Path, init: str, table: pd.DataFrame, data: Patc
                    published: Path) -> None:
     """``pretext_dir/<init>.pt`` as stage ``pretrain@<init>`` or ``maml`` makes it, on the fold's
     train / val patches (once per fold: the study pretrains once and fine-tunes per seed); ``spqr``:
-    the ``published`` model as ``python -m pipeline import-spqr`` reads it."""
+    the ``published`` model as ``python -m pipeline import-spqr`` reads it. MAML from another
+    initialisation (``maml.init: models/pretext/<name>.pt``) starts from the fold's ``<name>.pt``."""
     out = pretext_dir / f"{init}.pt"
     if init == finetune_stage.RANDOM or out.is_file():
         return
     if init == "spqr":
         import_spqr(published, out)
     elif init == "maml":
-        maml_stage(pretext_dir, out, pretext_dir / "maml.csv", None, maml_config(params_path), progress=False,
-                   data=data, table=table)
+        config = maml_config(params_path)
+        start = Path(config.init)
+        if config.init != finetune_stage.RANDOM and start.parent == Path("models/pretext"):
+            # The study's path of another initialisation (e.g. models/pretext/spqr.pt): the fold's own.
+            initialisation(params_path, start.stem, table, data, pretext_dir, published)
+            config = replace(config, init=str(pretext_dir / start.name))
+        maml_stage(pretext_dir, out, pretext_dir / "maml.csv", None, config, progress=False, data=data, table=table)
     else:
         pretrain(pretext_dir, init, out, pretext_dir / f"{init}.csv", pretext_dir / f"{init}.png",
                  pretrain_config(params_path, init), progress=False, data=data)
@@ -565,9 +572,8 @@ def main(argv=None) -> int:
     parser.add_argument("--fractions", type=float, nargs="+", metavar="F",
                         help="label efficiency: per fold, this fraction of the training sequences is labelled (nested "
                              "sets) and the rest are unlabelled frames, pseudo-labelled by the prelabel section (the "
-                             f"few-labels recipe: {' '.join(FEW_LABELS)} --published), which the pretext tasks and "
-                             "MAML learn from; fine-tuning, its val split and the hard negatives use the labelled "
-                             "ones only")
+                             f"few-labels recipe: {' '.join(FEW_LABELS)} --published), which every training stage "
+                             "learns from as well; the val split and the hard negatives use the labelled ones only")
     parser.add_argument("--curve", type=Path, default=Path("label_efficiency.png"),
                         help="with --fractions: the label-efficiency curve (F1 and mAP per init) as a PNG")
     parser.add_argument("--no-reference", action="store_true", help="train the pipeline's recipe only")

@@ -48,6 +48,9 @@ class FinetuneConfig:
     reg_weight: float = setting(10.0, ge=0)  # weight of the (x, y, r) L1 term against the BCE
     ball_weight: float = setting(1.0, gt=0)  # weight of ball patches in the BCE (no-ball patches: 1)
     final_splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])  # the deployed model learns these
+    # The unlabelled pool's pseudo-labelled patches train beside the refined ones (self-training):
+    # with a few refined frames among many, fine-tuning on those alone overfits them.
+    pseudo_labels: bool = True
     hard_negatives: HardNegativesConfig = field(default_factory=HardNegativesConfig)  # the deployed model's rounds
     train: dict = field(default_factory=dict)
 
@@ -138,6 +141,9 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
     # may no longer be held out (train.keep last: no choice of epoch on data the model has seen).
     train = data.subset(np.isin(data.splits, config.final_splits)) if final else data.split("train")
     val = data.split("val").to(device)
+    # With config.pseudo_labels every run adds the whole pool to its refined patches (fractions
+    # subset the refined train split only); val stays refined.
+    pool = data.subset((data.splits == schema.UNLABELLED) & config.pseudo_labels)
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
             raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
@@ -149,7 +155,7 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
         started = time.perf_counter()
         name = FINAL if final else run_name(init, seed, fraction)
         detector, origin = initial_detector(init, seed, model_config, pretext_dir)
-        subset = train.subset(index).to(device)
+        subset = train.subset(index).concat(pool).to(device)
         # The training state lives beside the output folder, not in it: dvc repro deletes a stage's
         # outputs before it runs, which would throw away what --resume needs after a kill.
         state_path = Path(out_dir).parent / f".{Path(out_dir).name}.{name}.state.pt"
@@ -171,6 +177,7 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
         save_checkpoint(Path(out_dir) / f"{name}.pt", kind="detector", extractor_state=extractor_state,
                         heads_state=heads_state, config=detector.config, metrics=best,
                         extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": len(index),
+                               "pseudo_labelled_patches": len(pool),
                                "splits": list(config.final_splits) if final else ["train"],
                                "reg_weight": config.reg_weight, "ball_weight": config.ball_weight,
                                "train": asdict(train_config),

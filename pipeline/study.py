@@ -25,7 +25,8 @@ from pipeline.training import PatchData
 
 MANIFEST_COLUMNS = ("patch_id", "split")
 # Frames nobody reviewed (``refine.keep_unreviewed``) are cut around their pseudo-labels into the
-# unlabelled pool: the pretext tasks and MAML learn from it, fine-tuning, val and test never do.
+# unlabelled pool: the pretext tasks and MAML learn from it, fine-tuning beside the refined train
+# split with ``finetune.pseudo_labels``; val and test never hold it.
 LABEL_FREE_SPLITS = ("train", schema.UNLABELLED)
 
 

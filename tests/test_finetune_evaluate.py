@@ -82,7 +82,7 @@ def test_the_final_model_learns_from_every_final_split(study, tmp_path):
     assert FinetuneConfig(final_splits=["val", "test"]).validate()[0].startswith("final_splits: the train split")
 
 
-def test_the_unlabelled_pool_is_pretrained_on_and_never_fine_tuned_on(tmp_path):
+def test_the_unlabelled_pool_is_pretrained_on_and_fine_tuned_on_only_with_pseudo_labels(tmp_path):
     splits = synthetic_splits(tmp_path / "splits", n=96)
     manifest = pd.read_csv(splits / "manifest.csv")
     train = manifest.index[manifest["split"] == "train"]
@@ -94,12 +94,20 @@ def test_the_unlabelled_pool_is_pretrained_on_and_never_fine_tuned_on(tmp_path):
     result = pretrain(splits, "edge", tmp_path / "edge.pt", tmp_path / "edge.csv", tmp_path / "edge.png",
                       PretrainConfig(task="edge", train=FAST), progress=False)
     assert result.train_patches == counts["train"] + counts["unlabelled"] and result.val_patches == counts["val"]
-    config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[1.0])
-    [run] = finetune(splits, "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(), progress=False)
-    [final] = finetune(splits, "random", 0, tmp_path / "f", tmp_path / "c", config, FAST, ModelConfig(),
-                       progress=False, final=True)
-    assert run.train_patches == counts["train"]
-    assert final.train_patches == counts["train"] + counts["val"] + counts["test"]
+    labelled = counts["train"] + counts["val"] + counts["test"]
+    for pseudo in (False, True):
+        config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[0.5, 1.0], pseudo_labels=pseudo)
+        half, whole = finetune(splits, "random", 0, tmp_path / f"m{pseudo}", tmp_path / "c", config, FAST,
+                               ModelConfig(), progress=False)
+        [final] = finetune(splits, "random", 0, tmp_path / f"f{pseudo}", tmp_path / "c", config, FAST,
+                           ModelConfig(), progress=False, final=True)
+        added = counts["unlabelled"] if pseudo else 0  # the whole pool at every fraction
+        assert whole.train_patches == counts["train"] + added and half.train_patches < whole.train_patches
+        assert half.train_patches - added == len(nested_subsets(
+            load_splits(splits).split("train").labels_np, [0.5], 0)[0.5])
+        assert final.train_patches == labelled + added
+        extra = load_checkpoint(tmp_path / f"m{pseudo}" / "random-0-1.pt").extra
+        assert (extra["train_patches"], extra["pseudo_labelled_patches"]) == (counts["train"], added)
 
 
 def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):

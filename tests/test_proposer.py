@@ -140,3 +140,19 @@ def test_a_manifest_of_another_frames_store_is_a_clear_error(project):
 def test_load_config_applies_the_sections_train_overrides(project):
     params, train = load_config(project / "params.yaml")
     assert params.input_size == [320, 240] and train.steps == 6 and train.batch_size == 4
+
+
+def test_the_proposer_learns_from_the_pseudo_labelled_pool_unless_told_not_to(project):
+    manifest = pd.read_csv(project / "manifest.csv")
+    manifest.loc[:2, "split"] = schema.UNLABELLED  # three of the eight training frames: pseudo-labels only
+    manifest.to_csv(project / "manifest.csv", index=False)
+    params = yaml.safe_load((project / "params.yaml").read_text())
+    for splits, frames in ((params["proposer"]["splits"], 8), (["train"], 5)):
+        params["proposer"]["splits"] = splits
+        (project / "params.yaml").write_text(yaml.safe_dump(params))
+        out = project / f"proposer-{frames}.pt"
+        result = proposer_stage(project / "frames", project / "labels.parquet", project / "manifest.csv", out,
+                                project / "curves.csv", project / "coverage.json", project / "params.yaml",
+                                progress=False)
+        assert load_proposer(out)[1].extra["train_frames"] == frames
+        assert set(result["splits"]) == {"val", "test"}  # the pool is never scored as if it were truth
