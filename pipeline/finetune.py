@@ -1,5 +1,6 @@
 """Stage ``finetune@<init>-<seed>``: the ball detector trained on the labelled train split from
-one initialisation, for every labelled fraction of ``finetune.label_fractions``.
+one initialisation, for every labelled fraction of ``finetune.label_fractions``; with
+``finetune.pseudo_labels`` the unlabelled pool's pseudo-labelled patches train beside them.
 
 Every initialisation gets the same detector, loss, training loop and budget; only the weights it
 starts from differ: ``random`` (the run's seed), or the feature extractor (and heads, where a

@@ -35,7 +35,8 @@ class ProposerParams:
     """``proposer`` section of params.yaml (``train`` holds overrides of the ``train`` section)."""
 
     input_size: list[int] = field(default_factory=lambda: [320, 240])  # (width, height) frames are resized to
-    splits: list[str] = setting(factory=lambda: ["train", schema.UNLABELLED], choices=SPLITS, nonempty=True)  # the frames it learns from
+    # the frames it learns from (the unlabelled pool: by its pseudo-labels)
+    splits: list[str] = setting(factory=lambda: ["train", schema.UNLABELLED], choices=SPLITS, nonempty=True)
     zoom: list[float] = field(default_factory=lambda: [0.3, 1.5])  # augmentation: zoom range (below 1: far balls)
     reg_weight: float = setting(1.0, ge=0)  # L1 of centre offset and log radius against the focal loss
     train: dict = field(default_factory=dict)
