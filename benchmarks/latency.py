@@ -10,7 +10,10 @@ number of candidates in a typical frame), beside the same model in eager PyTorch
 simulated frames (``pipeline.simulate.render``, as benchmarks/prelabel.py) with each candidate
 generator, and the share of each frame's time its candidates take (the rest: crops, the model,
 re-centring, NMS). Targets: under 0.2 ms per patch at batch 16, and the whole detect path at
-30 frames/s or more, on one thread.
+30 frames/s or more, on one thread. Last, the cost a frame of the default detect path
+(``params.yaml``'s ``detect``): milliseconds and multiply-adds of each part (candidates, crops,
+patch model, NMS, the rest), against a NAO's budget (2.5 ms and 20 M multiply-adds a frame), and
+the patch model's share in CompiledNN for each model in SPQR's layout.
 
 The learned generator runs the proposer of ``--proposer`` (default ``models/proposer.pt`` where
 a ``dvc repro`` made it, else a randomly initialised one: the same network and cost; its random
@@ -64,6 +67,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "engines"
 import compiled_nn  # noqa: E402
 
 TARGET_MS = 0.2
+FRAME_TARGET_MS, FRAME_TARGET_MACS = 2.5, 20e6  # a NAO's vision budget for the whole ball pipeline (issue 33)
 SPQR_PUBLISHED = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
 
 
@@ -110,6 +114,46 @@ def multiply_adds(model: str | Path | bytes, shape: tuple[int, ...]) -> int:
     return total
 
 
+class _Timed:
+    """A callable wrapped so that its calls' seconds (and, for a scorer, patches) add up."""
+
+    def __init__(self, fn):
+        self.fn, self.seconds, self.items = fn, 0.0, 0
+        self.patch_size = getattr(fn, "patch_size", None)
+
+    def __call__(self, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - start
+            self.items += len(args[0]) if self.patch_size else 0
+
+
+def detect_cost(scorer, generator, images: list[np.ndarray], config: DetectConfig) -> dict[str, float]:
+    """Seconds a frame of each part of ``detect_frames`` (the default path: candidates, crops,
+    patch model, NMS, the rest: thresholds, re-centred windows, tables) and the patches a frame it
+    scores, from one timed pass. The library's own crop and NMS functions are wrapped for the pass,
+    so the path timed is the one ``detect`` runs."""
+    from pipeline import inference
+
+    timed_scorer, timed_generator = _Timed(scorer), _Timed(generator)
+    crops, nms = _Timed(inference.crop_windows), _Timed(inference.circle_nms)
+    metas = [{"frame_id": f"f{i}"} for i in range(len(images))]
+    inference.crop_windows, inference.circle_nms = crops, nms
+    try:
+        start = time.perf_counter()
+        detect_frames(timed_scorer, zip(metas, images), config, generator=timed_generator)
+        total = time.perf_counter() - start
+    finally:
+        inference.crop_windows, inference.circle_nms = crops.fn, nms.fn
+    n = len(images)
+    parts = {"candidates": timed_generator.seconds, "crops": crops.seconds, "patch model": timed_scorer.seconds,
+             "NMS": nms.seconds}
+    return {**{k: v / n for k, v in parts.items()}, "rest": (total - sum(parts.values())) / n, "total": total / n,
+            "patches": timed_scorer.items / n}
+
+
 def session(path: str, level) -> ort.InferenceSession:
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
@@ -128,8 +172,9 @@ def frames_640(n: int) -> list[np.ndarray]:
     return out[:n]
 
 
-def spqr_latency(folder: Path, repeat: int, tmp: str) -> None:
-    """Per-patch time of a model in SPQR's layout: ONNX Runtime at batch 1 and 16, CompiledNN."""
+def spqr_latency(folder: Path, repeat: int, tmp: str) -> float | None:
+    """Per-patch time of a model in SPQR's layout: ONNX Runtime at batch 1 and 16, CompiledNN
+    (its seconds a patch are returned; None where CompiledNN does not build)."""
     from pipeline.keras_h5 import from_onnx
 
     model = SpqrModel(folder, threads=1)
@@ -153,6 +198,7 @@ def spqr_latency(folder: Path, repeat: int, tmp: str) -> None:
     print(f"{'backend':<34} {'batch':>5} {'ms/batch':>9} {'ms/patch':>9}")
     for name, batch, t in rows:
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}")
+    return next((t for name, _, t in rows if name.startswith("compiled_nn")), None)
 
 
 def main() -> None:
@@ -216,9 +262,10 @@ def main() -> None:
             mark = "  (target < 0.2: " + ("met)" if t * 1e3 / batch < TARGET_MS else "MISSED)")
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}{mark}")
 
+    compiled = {}  # folder -> CompiledNN seconds a patch
     for folder in args.spqr:
         if (folder / SPQR_FILES["features"]).is_file():
-            spqr_latency(folder, args.repeat, tmp.name)
+            compiled[folder] = spqr_latency(folder, args.repeat, tmp.name)
         else:
             print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
 
@@ -262,6 +309,29 @@ def main() -> None:
         mark = "  (target >= 30: " + ("met)" if n / best >= 30 else "MISSED)") if name != "sliding" else ""
         print(f"{name:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f} "
               f"{best_candidates / n * 1e3:>13.1f} {best_candidates / best:>6.0%}{mark}")
+
+    config = build(DetectConfig, load_section(Path(__file__).resolve().parents[1] / "params.yaml", "detect"), "detect")
+    generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
+                 if config.proposals == "learned" else make_generator(config))
+    cost = min((detect_cost(scorer, generator, images, config) for _ in range(min(args.repeat, 3))),
+               key=lambda c: c["total"])
+    macs = {"candidates": proposer_macs if config.proposals == "learned" else 0,
+            "patch model": cost["patches"] * patch_macs}
+    print(f"\ncost a frame of the default detect path (params.yaml detect: {config.proposals} candidates, at most "
+          f"{config.max_candidates} windows, {config.refine_passes} re-centring passes; {cost['patches']:.1f} patches "
+          "scored a frame), ONNX Runtime, 1 thread, best of 3")
+    print(f"{'part':<12} {'ms/frame':>9} {'share':>6} {'multiply-adds':>14}")
+    for part in ("candidates", "crops", "patch model", "NMS", "rest"):
+        cell = f"{macs[part] / 1e6:>12.1f} M" if part in macs else ""
+        print(f"{part:<12} {cost[part] * 1e3:>9.2f} {cost[part] / cost['total']:>6.0%} {cell:>14}")
+    total_macs = sum(macs.values())
+    print(f"{'total':<12} {cost['total'] * 1e3:>9.2f} {'':>6} {total_macs / 1e6:>12.1f} M   (targets: "
+          f"<= {FRAME_TARGET_MS} ms: {'met' if cost['total'] * 1e3 <= FRAME_TARGET_MS else 'MISSED'}, "
+          f"<= {FRAME_TARGET_MACS / 1e6:.0f} M: {'met' if total_macs <= FRAME_TARGET_MACS else 'MISSED'})")
+    for folder, per_patch in compiled.items():
+        if per_patch is not None:
+            print(f"the patch model as {folder} in CompiledNN: {cost['patches']:.1f} patches x "
+                  f"{per_patch * 1e6:.1f} us = {cost['patches'] * per_patch * 1e3:.2f} ms a frame")
     tmp.cleanup()
 
 
