@@ -67,7 +67,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "engines"
 import compiled_nn  # noqa: E402
 
 TARGET_MS = 0.2
-FRAME_TARGET_MS, FRAME_TARGET_MACS = 2.5, 20e6  # a NAO's vision budget for the whole ball pipeline (issue 33)
+FRAME_TARGET_MS, FRAME_TARGET_MACS = 2.5, 20e6  # a NAO's vision budget for the whole ball pipeline
 SPQR_PUBLISHED = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
 
 
