@@ -126,6 +126,7 @@ finetune:                # one finetune@<init>-<seed> stage per pair
   ball_weight: 1.0       # BCE weight of ball patches against no-ball ones
   final_splits: [train, val, test]   # stage final: the deployed model, the chosen init and seed trained on these
   pseudo_labels: true    # the unlabelled pool (refine.keep_unreviewed) trains beside the refined patches: self-training
+  workers: 2             # label fractions fine-tuned side by side (CPU), each process on a share of train.threads
   # Stage final, then: rounds of detect on those frames, its wrong detections >= threshold as no-ball
   # patches (per_frame strongest a frame), and the model trained again from its initialisation on
   # everything (pipeline/hard_negatives.py).

@@ -213,15 +213,17 @@ class RunBook:
         return state
 
     @contextlib.contextmanager
-    def running(self, total: int, done: int, unit: str, progress: bool, desc: str | None = None) -> Iterator[RunBook]:
+    def running(self, total: int, done: int, unit: str, progress: bool, desc: str | None = None,
+                position: int = 0) -> Iterator[RunBook]:
         """dvclive (fed the history so far) and, with ``progress``, a bar of ``total`` ``unit``s
-        labelled ``desc`` (default: the run's name)."""
+        labelled ``desc`` (default: the run's name) on line ``position`` (runs side by side)."""
         self._live = Live(self.live_dir, self.history)
         try:
             if progress:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=total, initial=done, desc=desc or self.name, unit=unit, dynamic_ncols=True)
+                self._bar = tqdm(total=total, initial=done, desc=desc or self.name, unit=unit, dynamic_ncols=True,
+                                 position=position)
             yield self
         finally:
             if self._bar is not None:

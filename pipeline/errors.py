@@ -19,6 +19,9 @@ class InputError(PipelineError):
         where = f"{self.path}" if offset is None else f"{self.path} at byte {offset}"
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):  # raised in a worker process, re-raised in its parent
+        return type(self), (self.path, self.problem, self.offset)
+
 
 class ParamsError(PipelineError):
     """Invalid settings in params.yaml or on the command line; lists every problem at once.
@@ -29,3 +32,6 @@ class ParamsError(PipelineError):
         self.problems = [problems] if isinstance(problems, str) else list(problems)
         super().__init__(problems if isinstance(problems, str)
                          else "invalid settings:\n  " + "\n  ".join(self.problems))
+
+    def __reduce__(self):
+        return type(self), (self.problems if self.args[0] != self.problems[0] else self.args[0],)

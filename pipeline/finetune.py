@@ -18,7 +18,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ from pipeline.models.task import DetectionTask
 from pipeline.params import build, load_section
 from pipeline.study import HardNegativesConfig, Miner, PretextParams, load_splits, run_name
 from pipeline.training import PatchData, TrainConfig, fit, seed_everything, select_device
+from pipeline.workers import side_by_side, thread_share
 
 RANDOM = "random"
 FINAL = "final"
@@ -52,6 +54,9 @@ class FinetuneConfig:
     # The unlabelled pool's pseudo-labelled patches train beside the refined ones (self-training):
     # with a few refined frames among many, fine-tuning on those alone overfits them.
     pseudo_labels: bool = True
+    # Label fractions fine-tuned side by side on the CPU, each in its own process with its share of
+    # train.threads (pipeline.workers); the bytes are the same for any value.
+    workers: int = setting(1, ge=1)
     hard_negatives: HardNegativesConfig = field(default_factory=HardNegativesConfig)  # the deployed model's rounds
     train: dict = field(default_factory=dict)
 
@@ -126,11 +131,12 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
              resume: bool = False, progress: bool = True, data: PatchData | None = None,
              final: bool = False, miner: Miner | None = None) -> list[FinetuneRun]:
     """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
-    ``curves_dir/<run>.csv`` per fraction (``run_name``). ``final``: one model, ``final.pt``,
-    on every patch of ``config.final_splits`` (the deployed model, after the study chose the
-    initialisation and seed), then ``config.hard_negatives.rounds`` rounds: the model trained
-    again from ``init`` on those patches plus every hard negative ``miner`` found on the frames
-    (``pipeline.hard_negatives``; needed when rounds > 0)."""
+    ``curves_dir/<run>.csv`` per fraction (``run_name``), ``config.workers`` fractions side by
+    side on the CPU (``pipeline.workers``: the same bytes as one after another). ``final``: one
+    model, ``final.pt``, on every patch of ``config.final_splits`` (the deployed model, after the
+    study chose the initialisation and seed), then ``config.hard_negatives.rounds`` rounds: the
+    model trained again from ``init`` on those patches plus every hard negative ``miner`` found
+    on the frames (``pipeline.hard_negatives``; needed when rounds > 0)."""
     rounds = config.hard_negatives.rounds if final else 0
     if rounds and miner is None:
         raise ValueError("finetune.hard_negatives.rounds > 0 needs a miner of the training frames")
@@ -141,53 +147,70 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
     # The final model learns from final_splits; the val split still reports its loss per epoch but
     # may no longer be held out (train.keep last: no choice of epoch on data the model has seen).
     train = data.subset(np.isin(data.splits, config.final_splits)) if final else data.split("train")
-    val = data.split("val").to(device)
+    val = data.split("val")
     # With config.pseudo_labels every run adds the whole pool to its refined patches (fractions
     # subset the refined train split only); val stays refined.
     pool = data.subset((data.splits == schema.UNLABELLED) & config.pseudo_labels)
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
             raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
-    task = DetectionTask(reg_weight=config.reg_weight, ball_weight=config.ball_weight)
     train_config = TrainConfig(**{**asdict(train_config), "seed": seed})
-    runs = []
     subsets = ({1.0: np.arange(len(train))} if final else nested_subsets(train.labels_np, config.label_fractions, seed))
-    for fraction, index in subsets.items():
-        started = time.perf_counter()
-        name = FINAL if final else run_name(init, seed, fraction)
-        detector, origin = initial_detector(init, seed, model_config, pretext_dir)
-        subset = train.subset(index).concat(pool).to(device)
-        # The training state lives beside the output folder, not in it: dvc repro deletes a stage's
-        # outputs before it runs, which would throw away what --resume needs after a kill.
-        state_path = Path(out_dir).parent / f".{Path(out_dir).name}.{name}.state.pt"
-        result = fit(task, detector, subset, val, train_config, state_path=state_path,
-                     metrics_csv=Path(curves_dir) / f"{name}.csv", resume=resume, progress=progress)
-        states, mined = [result.state_path], []
-        for round_ in range(1, rounds + 1):
-            negatives = miner(detector, round_)
-            mined.append(len(negatives))
-            subset = subset.concat(negatives.to(device))
-            detector, _ = initial_detector(init, seed, model_config, pretext_dir)
-            result = fit(task, detector, subset, val, train_config,
-                         state_path=state_path.with_name(f"{state_path.name}.hard{round_}"),
-                         metrics_csv=Path(curves_dir) / f"{name}-hard{round_}.csv", resume=resume,
-                         progress=progress)
-            states.append(result.state_path)
-        extractor_state, heads_state = split_state(detector)
-        best = {k: v for k, v in result.best_metrics.items() if k not in ("epoch", "seconds", "lr")}
-        save_checkpoint(Path(out_dir) / f"{name}.pt", kind="detector", extractor_state=extractor_state,
-                        heads_state=heads_state, config=detector.config, metrics=best,
-                        extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": len(index),
-                               "pseudo_labelled_patches": len(pool),
-                               "splits": list(config.final_splits) if final else ["train"],
-                               "reg_weight": config.reg_weight, "ball_weight": config.ball_weight,
-                               "train": asdict(train_config),
-                               "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
-                               "steps_run": result.steps_run,
-                               **({"hard_negatives": {**asdict(config.hard_negatives), "mined": mined}}
-                                  if rounds else {})})
-        for state in states:
-            state.unlink(missing_ok=True)
-        runs.append(FinetuneRun(name, fraction, len(subset), result.best_epoch, result.best_val_loss,
-                                time.perf_counter() - started, mined))
-    return runs
+    workers = config.workers if device.type == "cpu" else 1
+    workers = min(workers, len(subsets))
+    run = partial(_fine_tune, init=init, seed=seed, val=val, n_pool=len(pool), out_dir=Path(out_dir),
+                  curves_dir=Path(curves_dir), config=config, train_config=train_config,
+                  threads=thread_share(train_config.threads, workers) if workers > 1 else train_config.threads,
+                  model_config=model_config, pretext_dir=Path(pretext_dir), resume=resume, progress=progress,
+                  rounds=rounds, miner=miner)
+    jobs = [(FINAL if final else run_name(init, seed, fraction), fraction, len(index),
+             train.subset(index).concat(pool), i % workers) for i, (fraction, index) in enumerate(subsets.items())]
+    return side_by_side(run, jobs, workers)
+
+
+def _fine_tune(name: str, fraction: float, n_labelled: int, train: PatchData, position: int, *, init: str, seed: int,
+               val: PatchData, n_pool: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
+               train_config: TrainConfig, threads: int, model_config: ModelConfig, pretext_dir: Path, resume: bool,
+               progress: bool, rounds: int, miner: Miner | None) -> FinetuneRun:
+    """One run of :func:`finetune` (here or in a worker process): ``train`` holds its labelled
+    patches and the pool; ``threads`` replaces ``train.threads`` (a share when runs go side by
+    side) without entering the checkpoint."""
+    started = time.perf_counter()
+    device = select_device(train_config.device)
+    task = DetectionTask(reg_weight=config.reg_weight, ball_weight=config.ball_weight)
+    run_config = replace(train_config, threads=threads)
+    train, val = train.to(device), val.to(device)
+    detector, origin = initial_detector(init, seed, model_config, pretext_dir)
+    # The training state lives beside the output folder, not in it: dvc repro deletes a stage's
+    # outputs before it runs, which would throw away what --resume needs after a kill.
+    state_path = out_dir.parent / f".{out_dir.name}.{name}.state.pt"
+    result = fit(task, detector, train, val, run_config, state_path=state_path, metrics_csv=curves_dir / f"{name}.csv",
+                 resume=resume, progress=progress, position=position)
+    states, mined = [result.state_path], []
+    for round_ in range(1, rounds + 1):
+        negatives = miner(detector, round_)
+        mined.append(len(negatives))
+        train = train.concat(negatives.to(device))
+        detector, _ = initial_detector(init, seed, model_config, pretext_dir)
+        result = fit(task, detector, train, val, run_config,
+                     state_path=state_path.with_name(f"{state_path.name}.hard{round_}"),
+                     metrics_csv=curves_dir / f"{name}-hard{round_}.csv", resume=resume, progress=progress,
+                     position=position)
+        states.append(result.state_path)
+    extractor_state, heads_state = split_state(detector)
+    best = {k: v for k, v in result.best_metrics.items() if k not in ("epoch", "seconds", "lr")}
+    save_checkpoint(out_dir / f"{name}.pt", kind="detector", extractor_state=extractor_state,
+                    heads_state=heads_state, config=detector.config, metrics=best,
+                    extra={"init": origin, "seed": seed, "label_fraction": fraction, "train_patches": n_labelled,
+                           "pseudo_labelled_patches": n_pool,
+                           "splits": list(config.final_splits) if name == FINAL else ["train"],
+                           "reg_weight": config.reg_weight, "ball_weight": config.ball_weight,
+                           "train": asdict(train_config),
+                           "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
+                           "steps_run": result.steps_run,
+                           **({"hard_negatives": {**asdict(config.hard_negatives), "mined": mined}}
+                              if rounds else {})})
+    for state in states:
+        state.unlink(missing_ok=True)
+    return FinetuneRun(name, fraction, len(train), result.best_epoch, result.best_val_loss,
+                       time.perf_counter() - started, mined)

@@ -413,15 +413,15 @@ def _train_epoch(task: Task, model: nn.Module, train: PatchData | FrameData, con
 
 def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchData | FrameData, config: TrainConfig, *,
         state_path: str | Path, metrics_csv: str | Path | None = None, live_dir: str | Path | None = None,
-        resume: bool = False, progress: bool = True,
+        resume: bool = False, progress: bool = True, position: int = 0,
         on_epoch_end: Callable[[dict], None] | None = None) -> FitResult:
     """Train ``model`` (built by ``task.build``) on ``train``, validating on ``val`` every epoch.
 
     ``state_path``: the training state, rewritten atomically after every epoch. ``resume``:
     continue from it when it exists and was made with the same maths-relevant settings (a
     fresh start, with a warning, otherwise). ``metrics_csv`` / ``live_dir``: per-epoch CSV /
-    dvclive folder. ``on_epoch_end`` is called with each epoch's row after its state is saved
-    (tests use it to interrupt).
+    dvclive folder. ``position``: the progress bar's line (runs side by side). ``on_epoch_end``
+    is called with each epoch's row after its state is saved (tests use it to interrupt).
     Returns with the best epoch's weights loaded into ``model``. The caller seeds the model's
     initialisation (``seed_everything(config.seed)`` before ``task.build``).
     """
@@ -455,7 +455,8 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
         best = Best(state["best_val_loss"], state["best_epoch"], state["best_model"])
 
     # Epochs: train, validate, keep the best, save the state.
-    with book.running(epochs * steps_per_epoch, epoch * steps_per_epoch, "batch", progress, f"train {task.name}"), \
+    with book.running(epochs * steps_per_epoch, epoch * steps_per_epoch, "batch", progress, f"train {task.name}",
+                      position), \
             torch_threads(config.threads), fused_layers(model, config.fused_kernels and device.type == "cpu"):
         while epoch < epochs and not stopped:
             epoch += 1

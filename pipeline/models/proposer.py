@@ -183,19 +183,22 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
     def uniform(lo, hi, *shape):
         return torch.empty(*shape).uniform_(lo, hi, generator=generator).to(device)
 
-    x = frames.float()
     b = balls.clone()
     flipped = (torch.rand(n, generator=generator) < flip).to(device)
-    x = torch.where(flipped.view(n, 1, 1, 1), x.flip(-1), x)
     b[..., 0] = torch.where(flipped[:, None], width - b[..., 0], b[..., 0])
     s = uniform(math.log(zoom[0]), math.log(zoom[1]), n).exp()
     reach = (1 - 1 / s).abs().clamp(max=1)  # how far the centre of the view may move, in half-frames
     tx, ty = uniform(-1, 1, n) * reach, uniform(-1, 1, n) * reach
-    theta = torch.zeros(n, 2, 3, device=device)
-    theta[:, 0, 0] = theta[:, 1, 1] = 1 / s
-    theta[:, 0, 2], theta[:, 1, 2] = tx, ty
-    grid = F.affine_grid(theta, [n, 3, height, width], align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    # Where each view pixel samples the frame, in normalised coordinates (pixel centres at
+    # (2 i + 1) / size - 1): u / s + t, mirrored for a flipped view. Separable, so built by
+    # broadcasting rather than affine_grid's matrix product; the flip costs no pass of its own.
+    u = (torch.arange(width, device=device) * 2 + 1) / width - 1
+    v = (torch.arange(height, device=device) * 2 + 1) / height - 1
+    mirror = torch.where(flipped, -1.0, 1.0).view(n, 1, 1)
+    s_, tx_, ty_ = s.view(n, 1, 1), tx.view(n, 1, 1), ty.view(n, 1, 1)
+    grid = torch.stack([((u.view(1, 1, width) / s_ + tx_) * mirror).expand(n, height, width),
+                        (v.view(1, height, 1) / s_ + ty_).expand(n, height, width)], -1)
+    x = F.grid_sample(frames.float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
     # A point at normalised input u appears at (u - t) * s in the view.
     b[..., 0] = ((b[..., 0] / width * 2 - 1 - tx[:, None]) * s[:, None] + 1) / 2 * width
     b[..., 1] = ((b[..., 1] / height * 2 - 1 - ty[:, None]) * s[:, None] + 1) / 2 * height
@@ -203,7 +206,8 @@ def augment_frames(frames: torch.Tensor, balls: torch.Tensor, generator: torch.G
     r = b[..., 2]
     gone = (b[..., 0] < -r) | (b[..., 0] >= width + r) | (b[..., 1] < -r) | (b[..., 1] >= height + r)
     b[gone] = float("nan")
-    x = x * uniform(gain[0], gain[1], n, 1, 1, 1) + uniform(-shift, shift, n, 3, 1, 1)
+    gains = uniform(gain[0], gain[1], n, 1, 1, 1)
+    x = torch.addcmul(uniform(-shift, shift, n, 3, 1, 1), x, gains)
     return x.clamp_(0, 255).contiguous(memory_format=torch.channels_last), b
 
 
