@@ -47,7 +47,7 @@ def rate(task, model, images, labels, steps, fused):
                 start = time.perf_counter()
             x, y = task.augment(images, labels, g)
             loss = task.loss(model(x), task.targets(x, y))[0]
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad()
             loss.backward()
             optimizer.step()
     return steps / (time.perf_counter() - start)

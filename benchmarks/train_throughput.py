@@ -210,7 +210,7 @@ def make_step(task, model, data: PatchData, batch: int, device: torch.device, am
             images = images.contiguous()
         with torch.autocast(device.type, enabled=amp), fused_layers(model, fused):
             loss, _ = task.loss(model(images), task.targets(images, labels))
-        optimizer.zero_grad(set_to_none=True)
+        optimizer.zero_grad()
         scaler.scale(loss).backward()
         scaler.step(optimizer)
         scaler.update()

@@ -38,7 +38,7 @@ from pipeline.store import atomic_file
 log = logging.getLogger(__name__)
 
 STATE_FORMAT = "ssl-ball-train-state"
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
 def cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -54,6 +54,7 @@ from pipeline.errors import ParamsError, PipelineError
 from pipeline.limits import problems_of, setting
 from pipeline.models import DetectionTask, ModelConfig
 from pipeline.models.task import Task
+from pipeline.optimizer import AdamW
 from pipeline.training import PatchData, epoch_rng, select_device
 
 INNER_LAYERS = ("all", "heads")
@@ -289,7 +290,7 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
     names = adaptable_names(model, params.inner_layers)
     task_names = sorted(train_tasks)
     episodes = _val_episodes(val_tasks, params)
-    optimizer = torch.optim.Adam(model.parameters(), lr=params.outer_lr)
+    optimizer = AdamW(model.parameters(), lr=params.outer_lr)  # Adam: no weight decay
     book = RunBook("maml", _fingerprint(params, {"tasks": {n: len(d) for n, d in sorted(train_tasks.items())},
                                                  **(fingerprint_extra or {})}),
                    state_path, row="iteration", metrics_csv=metrics_csv, csv_columns=CSV_COLUMNS,
@@ -307,7 +308,7 @@ def meta_train(model: nn.Module, train_tasks: Mapping[str, PatchData], val_tasks
         for it in range(start + 1, params.meta_iterations + 1):
             rng = epoch_rng(params.seed, it)
             batch = rng.choice(len(task_names), params.meta_batch, replace=params.meta_batch > len(task_names))
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad()
             params_now = dict(model.named_parameters())
             pres, posts = [], []
             for t in batch:

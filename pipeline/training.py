@@ -46,6 +46,7 @@ from pipeline.errors import InputError, ParamsError, PipelineError
 from pipeline.kernels import fused_layers
 from pipeline.limits import problems_of, setting
 from pipeline.models.task import Task
+from pipeline.optimizer import AdamW
 
 log = logging.getLogger(__name__)
 
@@ -265,20 +266,10 @@ class FrameData(_InMemory):
                    np.asarray(ids, dtype=str))
 
 
-def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
-    """The loop's AdamW, on the device the model's parameters are on: the fused kernel (one
-    pass over every parameter tensor per step, instead of a dozen small ops per tensor) where
-    this torch has it for that device, else the multi-tensor (foreach) one. Same update rule;
-    both are deterministic, so resuming stays bit-identical."""
-    params = list(model.parameters())
-    device = params[0].device.type if params else "cpu"
-    fused = device == "cuda" or (device == "cpu" and _TORCH_VERSION >= (2, 4))
-    kind = {"fused": True} if fused else {"foreach": True}
-    return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, **kind)
-
-
-_TORCH_VERSION = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2])
-
+def make_optimizer(model: nn.Module, config: TrainConfig) -> AdamW:
+    """The loop's AdamW (``pipeline.optimizer``: torch's fused kernel, one pass over every
+    parameter tensor per step; deterministic, so resuming stays bit-identical)."""
+    return AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
 
 def lr_factor(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
@@ -359,31 +350,39 @@ def evaluate(task: Task, model: nn.Module, data: PatchData | FrameData, config: 
 
 @dataclass
 class _Optimization:
-    """Optimizer, LR schedule and AMP scaler of one run: what one step and the saved state need."""
+    """Optimizer, LR schedule and AMP scaler of one run: what one step and the saved state need.
+    Step ``k`` (from 0) runs at ``base_lr * schedule(k)``."""
 
-    optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.LambdaLR
+    optimizer: AdamW
+    schedule: Callable[[int], float]
     scaler: torch.amp.GradScaler
+    step_count: int = 0
+
+    def __post_init__(self):
+        self.base_lr = self.optimizer.lr
+        self.optimizer.lr = self.base_lr * self.schedule(self.step_count)
 
     def state(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+        return {"optimizer": self.optimizer.state_dict(), "step_count": self.step_count,
                 "scaler": self.scaler.state_dict()}
 
     def load(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
+        self.step_count = state["step_count"]
+        self.optimizer.lr = self.base_lr * self.schedule(self.step_count)
         self.scaler.load_state_dict(state["scaler"])
 
     @property
     def lr(self) -> float:
-        return self.optimizer.param_groups[0]["lr"]
+        return self.optimizer.lr
 
     def step(self, loss: torch.Tensor) -> None:
-        self.optimizer.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad()
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)
         self.scaler.update()
-        self.scheduler.step()
+        self.step_count += 1
+        self.optimizer.lr = self.base_lr * self.schedule(self.step_count)
 
 
 def _train_epoch(task: Task, model: nn.Module, train: PatchData | FrameData, config: TrainConfig, epoch: int,
@@ -438,8 +437,7 @@ def fit(task: Task, model: nn.Module, train: PatchData | FrameData, val: PatchDa
     steps_per_epoch = len(_epoch_batches(task, train, config, 0))
     epochs = config.run_epochs(steps_per_epoch)
     optimizer = make_optimizer(model, config)
-    opt = _Optimization(optimizer,
-                        torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, steps_per_epoch, config)),
+    opt = _Optimization(optimizer, lambda s: lr_factor(s, steps_per_epoch, config),
                         torch.amp.GradScaler(device.type, enabled=amp))
 
     # Bookkeeping: continue from the saved state when it is this run's.

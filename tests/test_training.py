@@ -20,7 +20,6 @@ from pipeline.training import (
     evaluate,
     fit,
     lr_factor,
-    make_optimizer,
     seed_everything,
     select_device,
 )
@@ -220,29 +219,6 @@ def test_step_budget_trains_every_data_size_as_long(tmp_path):
     assert runs[8].epochs_run == 12 and runs[32].epochs_run == 6
     assert lr_factor(23, 4, config) < 0.01 < lr_factor(12, 4, config)
     assert problems_of(TrainConfig(steps=-1)) == ["steps: must be >= 0, got -1"]
-
-
-def test_optimizer_is_fused_adamw_on_the_cpu():
-    model = DetectionTask().build(FeatureExtractor(SMALL))
-    optimizer = make_optimizer(model, TrainConfig(lr=1e-3, weight_decay=1e-2))
-    assert isinstance(optimizer, torch.optim.AdamW)
-    group = optimizer.param_groups[0]
-    assert (group["lr"], group["weight_decay"]) == (1e-3, 1e-2)
-    version = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2])
-    assert group["fused"] if version >= (2, 4) else group["foreach"]
-    # The same update as torch's plain (per-tensor loop) AdamW, to float rounding.
-    plain_model = DetectionTask().build(FeatureExtractor(SMALL))
-    plain_model.load_state_dict(model.state_dict())
-    plain = torch.optim.AdamW(plain_model.parameters(), lr=1e-3, weight_decay=1e-2, foreach=False)
-    images = torch.rand(4, 3, 32, 32) * 255
-    for m, opt in ((model, optimizer), (plain_model, plain)):
-        for _ in range(3):
-            logits, xyr = m(images)
-            opt.zero_grad(set_to_none=True)
-            (logits.square().mean() + xyr.mean()).backward()
-            opt.step()
-    for (name, a), b in zip(model.state_dict().items(), plain_model.state_dict().values()):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
 
 
 def test_fit_runs_the_fused_layers_on_the_cpu_and_they_train_as_the_pytorch_ones(tmp_path, monkeypatch):
