@@ -2,6 +2,7 @@
 
     python benchmarks/latency.py [--model models/ball_detector.onnx | --checkpoint CKPT] [--frames 24]
                                  [--spqr ../shared/models/spqr-2024 models/robot/spqr]
+                                 [-S section.key=value ...] [--cost-only] [--proposer CKPT | ONNX | random]
 
 Per-patch latency of the exported ONNX model in ONNX Runtime (intra_op = inter_op = 1 thread,
 graph optimisation ORT_ENABLE_ALL, and ORT_ENABLE_BASIC for comparison) at batch 1 and 16 (the
@@ -29,7 +30,11 @@ built from ``../shared/vendor/CompiledNN`` as the tests build it.
 
 Without --model / --checkpoint the model is exported on the fly from a randomly initialised
 detector of ``params.yaml``'s model settings (``pretext.model``; same graph, same cost: latency
-does not depend on the weights). Each figure is the
+does not depend on the weights); ``--proposer random`` likewise a proposer of ``proposer``'s
+settings. ``-S section.key=value`` overrides a setting as ``dvc exp run -S`` does (the model,
+the proposer, ``detect``), so that a setting a team may pick is costed as
+``benchmarks/real_frames.py -S`` scores it; ``--cost-only`` prints the multiply-adds and the
+cost a frame alone. Each figure is the
 best of ``--repeat`` timed runs (the VM is noisy). With a GPU, eager PyTorch on CUDA is added.
 """
 
@@ -50,13 +55,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cv2  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
+import yaml  # noqa: E402
 
 from pipeline.detect import detect_frames  # noqa: E402
 from pipeline.inference import OnnxScorer  # noqa: E402
 from pipeline.export import load_detector, onnx_bytes, proposer_onnx_bytes  # noqa: E402
-from pipeline.models import BallDetector, BallProposer, load_proposer  # noqa: E402
+from pipeline.models import BallDetector, BallProposer, ProposerConfig, load_proposer  # noqa: E402
 from pipeline.models.detector import fold_batchnorm  # noqa: E402
-from pipeline.params import build, load_section  # noqa: E402
+from pipeline.params import build, load_section, set_setting  # noqa: E402
 from pipeline.proposals import DetectConfig, LearnedProposals, make_generator  # noqa: E402
 from pipeline.simulate.render import ENVIRONMENTS, simulate_sequence  # noqa: E402
 from pipeline.spqr import FILES as SPQR_FILES  # noqa: E402
@@ -68,7 +74,8 @@ import compiled_nn  # noqa: E402
 
 TARGET_MS = 0.2
 FRAME_TARGET_MS, FRAME_TARGET_MACS = 2.5, 20e6  # a NAO's vision budget for the whole ball pipeline
-SPQR_PUBLISHED = Path(__file__).resolve().parents[2] / "shared" / "models" / "spqr-2024"
+ROOT = Path(__file__).resolve().parents[1]
+SPQR_PUBLISHED = ROOT.parent / "shared" / "models" / "spqr-2024"
 
 
 def best_per_call(run, calls: int, repeat: int) -> float:
@@ -210,23 +217,47 @@ def main() -> None:
     parser.add_argument("--spqr", type=Path, nargs="+", default=[SPQR_PUBLISHED, Path("models/robot/spqr")],
                         help="models in SPQR's three-file layout to time in ONNX Runtime and CompiledNN")
     parser.add_argument("--proposer", default="models/proposer.pt",
-                        help="proposer checkpoint of the learned candidates (default: %(default)s where it exists)")
+                        help="proposer checkpoint of the learned candidates (default: %(default)s where it exists), "
+                             "an exported one (.onnx: run in ONNX Runtime), or 'random': one of the proposer "
+                             "section's settings")
+    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
+    parser.add_argument("-S", "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a setting of params.yaml (repeatable)")
+    parser.add_argument("--cost-only", action="store_true", help="only the multiply-adds and the cost a frame")
     args = parser.parse_args()
+    tmp = tempfile.TemporaryDirectory()
+    settings = yaml.safe_load(args.params.read_text())
+    for override in args.set:
+        set_setting(settings, override)
+    params = Path(tmp.name) / "params.yaml"
+    params.write_text(yaml.safe_dump(settings))
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     if args.checkpoint:
         detector = load_detector(args.checkpoint)
     else:
         torch.manual_seed(0)
-        pretext = build(PretextParams, load_section(Path(__file__).resolve().parents[1] / "params.yaml", "pretext"),
-                        "pretext")
+        pretext = build(PretextParams, load_section(params, "pretext"), "pretext")
         detector = fold_batchnorm(BallDetector(pretext.model_config()).eval())
-    size = detector.config.patch_size
-    tmp = tempfile.TemporaryDirectory()
     model = args.model
     if model is None:
         model = os.path.join(tmp.name, "ball_detector.onnx")
         Path(model).write_bytes(onnx_bytes(detector))
+    if not args.cost_only:
+        per_patch(model, detector, args.repeat)
+    compiled = {}  # folder -> CompiledNN seconds a patch
+    for folder in [] if args.cost_only else args.spqr:
+        if (folder / SPQR_FILES["features"]).is_file():
+            compiled[folder] = spqr_latency(folder, args.repeat, tmp.name)
+        else:
+            print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
+    frame_costs(args, params, model, detector, compiled)
+    tmp.cleanup()
+
+
+def per_patch(model: str, detector, repeat: int) -> None:
+    """Milliseconds a patch at batch 1 and 16: ONNX Runtime at two optimisation levels, eager PyTorch."""
+    size = detector.config.patch_size
     sessions = {"ORT_ENABLE_ALL": session(model, ort.GraphOptimizationLevel.ORT_ENABLE_ALL),
                 "ORT_ENABLE_BASIC": session(model, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)}
     rng = np.random.default_rng(0)
@@ -235,11 +266,11 @@ def main() -> None:
         x = rng.uniform(0, 255, (batch, detector.config.in_channels, size, size)).astype(np.float32)
         calls = 2000 if batch == 1 else 300
         for name, s in sessions.items():
-            t = best_per_call(lambda s=s, x=x: s.run(None, {"patch": x}), calls, args.repeat)
+            t = best_per_call(lambda s=s, x=x: s.run(None, {"patch": x}), calls, repeat)
             rows.append((f"onnxruntime {name}", batch, t))
         xt = torch.from_numpy(x)
         with torch.inference_mode():
-            t = best_per_call(lambda xt=xt: detector(xt), calls // 4, args.repeat)
+            t = best_per_call(lambda xt=xt: detector(xt), calls // 4, repeat)
         rows.append(("pytorch eager", batch, t))
         if torch.cuda.is_available():
             gpu = detector.to("cuda")
@@ -251,10 +282,10 @@ def main() -> None:
 
             with torch.inference_mode():
                 rows.append((f"pytorch eager {torch.cuda.get_device_name()}", batch,
-                             best_per_call(run_gpu, calls // 4, args.repeat)))
+                             best_per_call(run_gpu, calls // 4, repeat)))
             detector.to("cpu")
     print(f"ball detector latency: {os.cpu_count()} CPU cores on this machine, 1 thread used "
-          f"(onnxruntime {ort.__version__}, torch {torch.__version__}); best of {args.repeat}")
+          f"(onnxruntime {ort.__version__}, torch {torch.__version__}); best of {repeat}")
     print(f"{'backend':<34} {'batch':>5} {'ms/batch':>9} {'ms/patch':>9}")
     for name, batch, t in rows:
         mark = ""
@@ -262,22 +293,26 @@ def main() -> None:
             mark = "  (target < 0.2: " + ("met)" if t * 1e3 / batch < TARGET_MS else "MISSED)")
         print(f"{name:<34} {batch:>5} {t * 1e3:>9.3f} {t * 1e3 / batch:>9.4f}{mark}")
 
-    compiled = {}  # folder -> CompiledNN seconds a patch
-    for folder in args.spqr:
-        if (folder / SPQR_FILES["features"]).is_file():
-            compiled[folder] = spqr_latency(folder, args.repeat, tmp.name)
-        else:
-            print(f"\n(no model in SPQR's layout at {folder}: its latency is not measured)")
 
-    if Path(args.proposer).is_file():
+def frame_costs(args, params: Path, model: str, detector, compiled: dict) -> None:
+    """Multiply-adds, frames/s of each candidate generator (not with --cost-only), and the cost a
+    frame of the configured detect path, part by part."""
+    size = detector.config.patch_size
+    if args.proposer.endswith(".onnx"):  # the exported proposer (export's models/ball_proposer.onnx), ONNX Runtime
+        proposer, origin = args.proposer, f"{args.proposer} in ONNX Runtime, 1 thread"
+    elif args.proposer != "random" and Path(args.proposer).is_file():
         proposer, origin = load_proposer(args.proposer)[0], args.proposer
     else:
         torch.manual_seed(0)
-        proposer, origin = BallProposer().eval(), "a randomly initialised proposer"
+        input_size = tuple(load_section(params, "proposer").get("input_size", ProposerConfig().input_size))
+        proposer = BallProposer(ProposerConfig(input_size=input_size)).eval()
+        origin = "a randomly initialised proposer"
     patch_macs = multiply_adds(Path(model).read_bytes(), (1, detector.config.in_channels, size, size))
-    width, height = proposer.config.input_size
-    proposer_macs = multiply_adds(proposer_onnx_bytes(proposer), (1, 3, height, width))
-    windows = DetectConfig().max_candidates
+    graph = Path(proposer).read_bytes() if isinstance(proposer, str) else proposer_onnx_bytes(proposer)
+    width, height = LearnedProposals(proposer).input_size
+    proposer_macs = multiply_adds(graph, (1, 3, height, width))
+    configured = build(DetectConfig, load_section(params, "detect"), "detect")
+    windows = configured.max_candidates
     print(f"\nmultiply-adds (from the ONNX graphs): the patch model {patch_macs / 1e6:.2f} M a patch; the proposer "
           f"{proposer_macs / 1e6:.1f} M a frame ({width}x{height}); the learned detect path with {windows} windows "
           f"{(windows * patch_macs + proposer_macs) / 1e6:.0f} M a frame (before re-centred views)")
@@ -285,12 +320,13 @@ def main() -> None:
     images = frames_640(args.frames)
     metas = [{"frame_id": f"f{i}", "source": "bench", "camera": "upper"} for i in range(len(images))]
     scorer = OnnxScorer(model, threads=1)
-    print(f"\nfull-frame detect on {len(images)} simulated 640x480 frames, ONNX Runtime, 1 thread "
-          "(candidates + crops + model + NMS; frames already decoded)")
-    print(f"(learned: {origin})")
-    print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
-          f"{'share':>6}")
-    for name in ("learned", "classical", "sliding"):
+    print(f"(learned candidates: {origin})")
+    if not args.cost_only:
+        print(f"\nfull-frame detect on {len(images)} simulated 640x480 frames, ONNX Runtime, 1 thread "
+              "(candidates + crops + model + NMS; frames already decoded)")
+        print(f"{'proposals':<10} {'candidates/frame':>16} {'frames/s':>9} {'ms/frame':>9} {'candidates ms':>13} "
+              f"{'share':>6}")
+    for name in () if args.cost_only else ("learned", "classical", "sliding"):
         config = DetectConfig(proposals=name, batch_size=256 if name == "sliding" else 64)
         generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
                      if name == "learned" else make_generator(config))
@@ -310,7 +346,7 @@ def main() -> None:
         print(f"{name:<10} {result.frames['candidates'].mean():>16.1f} {n / best:>9.1f} {best / n * 1e3:>9.1f} "
               f"{best_candidates / n * 1e3:>13.1f} {best_candidates / best:>6.0%}{mark}")
 
-    config = build(DetectConfig, load_section(Path(__file__).resolve().parents[1] / "params.yaml", "detect"), "detect")
+    config = configured
     generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
                  if config.proposals == "learned" else make_generator(config))
     cost = min((detect_cost(scorer, generator, images, config) for _ in range(min(args.repeat, 3))),
@@ -332,7 +368,6 @@ def main() -> None:
         if per_patch is not None:
             print(f"the patch model as {folder} in CompiledNN: {cost['patches']:.1f} patches x "
                   f"{per_patch * 1e6:.1f} us = {cost['patches'] * per_patch * 1e3:.2f} ms a frame")
-    tmp.cleanup()
 
 
 if __name__ == "__main__":

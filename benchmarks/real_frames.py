@@ -31,6 +31,9 @@ in the same run:
 * **pipeline NAME** (``--variant NAME SECTION.KEY=VALUE ...``): the recipe with those overrides
   on top, e.g. ``--variant grey pretext.model.input=grey``; compared with the recipe per fold and
   seed.
+* **RECIPE NAME** (``--detect-variant NAME detect.KEY=VALUE ...``): every model above (trained
+  once) detecting again with those ``detect`` settings, e.g. ``--detect-variant w16
+  detect.max_candidates=16``: what a cheaper detect path costs in accuracy, the weights unchanged.
 
 * **label efficiency** (``--fractions``): per fold, that fraction of the training sequences is
   labelled (nested sets: a prefix of one seeded order) and the other training frames are the
@@ -101,7 +104,7 @@ from pipeline.labels import RefineConfig  # noqa: E402
 from pipeline.models import BallDetector, load_checkpoint, load_into_detector, load_proposer  # noqa: E402
 from pipeline.maml import load_config as maml_config  # noqa: E402
 from pipeline.maml import maml_stage  # noqa: E402
-from pipeline.params import build, load_section  # noqa: E402
+from pipeline.params import build, load_section, set_setting  # noqa: E402
 from pipeline.labelers.base import Labeller  # noqa: E402
 from pipeline.prelabel import PrelabelConfig, label_frames, make_labeller  # noqa: E402
 from pipeline.patchset import PatchesConfig, cut_frame, frame_balls, frame_robots  # noqa: E402
@@ -252,15 +255,6 @@ def score(scorer, frames, labels, test_ids, patches, config: DetectConfig, ball_
 
 
 # ------------------------------------------------------------------------------------ the pipeline's recipe
-def _set(params: dict, override: str) -> None:
-    key, _, value = override.partition("=")
-    *path, last = key.split(".")
-    node = params
-    for part in path:
-        node = node.setdefault(part, {})
-    node[last] = yaml.safe_load(value)
-
-
 def fold_data(params_path: Path, train_ids, frames, index, labels, groups,
               unlabelled: frozenset[str] = frozenset()) -> tuple[pd.DataFrame, PatchData]:
     """The patches of a fold's training frames as the patches and split stages cut and deal
@@ -584,6 +578,11 @@ def main(argv=None) -> int:
     parser.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "SECTION.KEY=VALUE"),
                         help="also train the recipe (random init) with these overrides on top, as row 'pipeline NAME', "
                              "compared with the recipe per fold and seed (repeatable)")
+    parser.add_argument("--detect-variant", nargs="+", action="append", default=[],
+                        metavar=("NAME", "detect.KEY=VALUE"),
+                        help="also detect with these detect settings, every trained model and the published one "
+                             "(the same weights), as row 'RECIPE NAME', compared with the recipe per fold and seed "
+                             "(repeatable): e.g. w16 detect.max_candidates=16")
     parser.add_argument("--spqr-files", action="store_true",
                         help="also score each deployable model (input grey, norm batch or none, linear x y r) as "
                              "export writes it for SPQR's robots: its three ONNX files in ONNX Runtime, fed as "
@@ -621,17 +620,25 @@ def main(argv=None) -> int:
         params_path = Path(tmp) / "params.yaml"
         params = yaml.safe_load(args.params.read_text())
         for override in recipe:
-            _set(params, override)
+            set_setting(params, override)
         params_path.write_text(yaml.safe_dump(params))
         variants = {}  # name -> its params file
         for name, *overrides in args.variant:
             varied = yaml.safe_load(params_path.read_text())
             for override in overrides:
-                _set(varied, override)
+                set_setting(varied, override)
             variants[name] = Path(tmp) / f"params-{name}.yaml"
             variants[name].write_text(yaml.safe_dump(varied))
         refine = build(RefineConfig, load_section(params_path, "refine"), "refine")
         detect_config = build(DetectConfig, load_section(params_path, "detect"), "detect")
+        detect_variants = {}  # name -> its DetectConfig
+        for name, *overrides in args.detect_variant:
+            if not overrides or not all(o.startswith("detect.") for o in overrides):
+                parser.error(f"--detect-variant {name}: give detect.KEY=VALUE settings, got {overrides}")
+            varied = yaml.safe_load(params_path.read_text())
+            for override in overrides:
+                set_setting(varied, override)
+            detect_variants[name] = build(DetectConfig, varied["detect"], "detect")
         patches_config = build(PatchesConfig, load_section(params_path, "patches"), "patches")
         ball_share = patches_config.ball_share
         shares = (ball_share * (1 - patches_config.share_jitter), ball_share * (1 + patches_config.share_jitter))
@@ -649,6 +656,8 @@ def main(argv=None) -> int:
         prelabel_name = "" if labelling is None else f"{labelling[0].backend} {Path(labelling[0].weights).name}"
         for name, *overrides in args.variant:
             print(f"pipeline {name}: the recipe with " + ", ".join(overrides))
+        for name, *overrides in args.detect_variant:
+            print(f"RECIPE {name}: its models detecting with " + ", ".join(overrides))
         rows = []
         pooled: dict[tuple[str, int], list] = {}  # (recipe, seed) -> each fold's (test frames, detections)
         for k, test_ids in enumerate(folds):
@@ -675,7 +684,7 @@ def main(argv=None) -> int:
                     print(f"fold {k}{at}: {len(labelled)} labelled sequences, {len(labelled_ids)} labelled frames, "
                           f"{len(pool)} unlabelled", flush=True)
                 table, data = fold_data(params_path, train_ids, frames, index, fold_labels, groups, pool)
-                generator = None
+                generator, variant_generators = None, {name: None for name in detect_variants}
                 if not args.no_detect:
                     t0 = time.perf_counter()
                     proposer = fold_proposer(params_path, table, data, frames, fold_labels,
@@ -693,6 +702,10 @@ def main(argv=None) -> int:
                               f"{c['windows_per_frame']:.1f} windows a frame", flush=True)
                     print(f"fold {k}{at} proposer trained in {time.perf_counter() - t0:.0f} s", flush=True)
                     generator = learned if detect_config.proposals == "learned" else None
+                    for name, config in detect_variants.items():
+                        variant_generators[name] = (
+                            LearnedProposals(proposer, config.learned_scales, config.max_candidates, ball_share)
+                            if config.proposals == "learned" else None)
                 # The final stage's hard-negative rounds mine the fold's labelled training frames, with its candidates.
                 miner = frame_miner(lambda ids=labelled_ids: ((f, frames[f]) for f in ids), refined, detect_config,
                                     patches_config, hard_negatives,
@@ -700,7 +713,8 @@ def main(argv=None) -> int:
                                                                     detect_config.max_candidates, ball_share))
 
                 def record(name: str, seed: int, scorer, label: str, k=k, test_ids=test_ids, patches=patches,
-                           generator=generator, fraction=fraction, n_labelled=len(labelled_ids)) -> None:
+                           generator=generator, fraction=fraction, n_labelled=len(labelled_ids),
+                           variant_generators=variant_generators) -> None:
                     """Score ``scorer`` on the fold's test patches and frames; keep and print its row."""
                     result, detections = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
                                                not args.no_detect, generator, prelabel_threshold)
@@ -711,6 +725,14 @@ def main(argv=None) -> int:
                     cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
                     print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} "
                           "balls]", flush=True)
+                    for variant, config in detect_variants.items() if not args.no_detect else ():
+                        result, detections = score(scorer, frames, labels, test_ids, patches, config, ball_share,
+                                                   True, variant_generators[variant], prelabel_threshold)
+                        pooled.setdefault((f"{name} {variant}", seed, fraction), []).append((test_ids, detections))
+                        rows.append({"recipe": f"{name} {variant}", "fold": k, "seed": seed, "fraction": fraction,
+                                     "labelled_frames": n_labelled, **result})
+                        cells = " ".join(f"{c} {result[c]:.3f}" for c in FRAME_METRICS)
+                        print(f"fold {k} {label} {variant}: {cells}", flush=True)
 
                 if published is not None and fraction == fractions[-1]:
                     record("spqr published", 0, published, "spqr published (as it is)", fraction=math.nan,

@@ -37,6 +37,19 @@ def load_section(path: str | Path, section: str) -> dict:
     return value
 
 
+def set_setting(params: dict, override: str) -> None:
+    """Apply ``section.key=value`` to a params mapping as ``dvc exp run -S`` does (the value read
+    as YAML; missing sections are created)."""
+    key, sep, value = override.partition("=")
+    if not sep or not key:
+        raise ParamsError(f"{override!r}: expected section.key=value")
+    *path, last = key.split(".")
+    node = params
+    for part in path:
+        node = node.setdefault(part, {})
+    node[last] = yaml.safe_load(value)
+
+
 def _check(value, hint) -> bool:
     origin = typing.get_origin(hint)
     if hint is typing.Any:

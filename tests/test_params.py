@@ -101,3 +101,17 @@ def test_an_imported_checkpoint_in_models_pretext_is_a_valid_init(tmp_path):
     (tmp_path / "models" / "pretext").mkdir(parents=True)
     (tmp_path / "models" / "pretext" / "spqr.pt").write_bytes(b"")
     assert check_file(path) == []
+
+
+def test_an_override_sets_a_nested_value_parsed_as_yaml():
+    from pipeline.errors import ParamsError
+    from pipeline.params import set_setting
+
+    params = {"detect": {"max_candidates": 64}}
+    set_setting(params, "detect.max_candidates=16")
+    set_setting(params, "detect.learned_scales=[0.85, 1.7]")
+    set_setting(params, "pretext.model.pool_after=[1,2,3]")  # sections made as needed
+    assert params == {"detect": {"max_candidates": 16, "learned_scales": [0.85, 1.7]},
+                      "pretext": {"model": {"pool_after": [1, 2, 3]}}}
+    with pytest.raises(ParamsError, match="expected section.key=value"):
+        set_setting(params, "detect.max_candidates")
