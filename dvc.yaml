@@ -19,6 +19,7 @@ stages:
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/params.py
       - pipeline/patchset.py
       - pipeline/plots.py
@@ -32,6 +33,7 @@ stages:
       - pipeline/study.py
       - pipeline/training.py
       - pipeline/windows.py
+      - pipeline/workers.py
     params:
       - simulate
       - extract
@@ -222,6 +224,7 @@ stages:
         - pipeline/kernels
         - pipeline/models
         - pipeline/numerics.py
+        - pipeline/optimizer.py
         - pipeline/patchset.py
         - pipeline/plots.py
         - pipeline/pretext
@@ -266,6 +269,7 @@ stages:
       - pipeline/meta_learning.py
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/patchset.py
       - pipeline/plots.py
       - pipeline/pretext
@@ -308,6 +312,7 @@ stages:
       - pipeline/kernels
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/schema.py
@@ -315,6 +320,7 @@ stages:
       - pipeline/study.py
       - pipeline/training.py
       - pipeline/windows.py
+      - pipeline/workers.py
     params:
       - train
       - pretext.model
@@ -353,6 +359,7 @@ stages:
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/schema.py
@@ -360,6 +367,7 @@ stages:
       - pipeline/study.py
       - pipeline/training.py
       - pipeline/windows.py
+      - pipeline/workers.py
     params:
       - finetune.inits
       - finetune.seeds
@@ -394,6 +402,7 @@ stages:
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/proposals.py
@@ -403,6 +412,7 @@ stages:
       - pipeline/study.py
       - pipeline/training.py
       - pipeline/windows.py
+      - pipeline/workers.py
     params:
       - train
       - pretext.model
@@ -481,6 +491,7 @@ stages:
       - pipeline/metrics.py
       - pipeline/models
       - pipeline/numerics.py
+      - pipeline/optimizer.py
       - pipeline/patchset.py
       - pipeline/pretext
       - pipeline/proposals.py

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import torch
 
+
 class AdamW:
     """One parameter group, decoupled weight decay; ``state_dict`` / ``load_state_dict`` for resuming."""
 

@@ -1,11 +1,12 @@
 """Independent training runs side by side, each in a spawned process with its share of the threads.
 
 A ~13k-parameter detector on batches of 64 patches keeps a second core busy badly: on a 2-core
-machine two torch threads train it about 1.1-1.5x faster than one, while two one-thread runs side
-by side do twice the work in about 1.2x the time (docs/benchmarks.md). A run's bytes do not depend
-on its thread count (the fused kernels sum weight gradients in fixed chunks of samples, and the
-numeric paths are pinned: ``pipeline.numerics``), so running side by side changes the wall-clock
-time and nothing else; tests/test_workers.py holds that.
+machine two torch threads train it 1.1-1.3x faster than one, while two one-thread runs side by
+side take about 1.1x the time of one alone (docs/experiments.md). A fine-tuning run's bytes do
+not depend on its thread count (the fused kernels sum weight gradients in fixed chunks of
+samples, and the numeric paths are pinned: ``pipeline.numerics``), so running side by side
+changes the wall-clock time and nothing else; tests/test_workers.py holds that. (The proposer's
+plain convolutions do depend on it: it trains alone, on ``train.threads``.)
 
 Processes, not threads: every run sets torch's thread count, swaps in the fused layers and
 seeds the global generators, all of which is per process. ``spawn``, not ``fork``: forking a
