@@ -309,9 +309,10 @@ def frame_costs(args, params: Path, model: str, detector, compiled: dict) -> Non
         origin = "a randomly initialised proposer"
     patch_macs = multiply_adds(Path(model).read_bytes(), (1, detector.config.in_channels, size, size))
     graph = Path(proposer).read_bytes() if isinstance(proposer, str) else proposer_onnx_bytes(proposer)
-    width, height = LearnedProposals(proposer).input_size
-    proposer_macs = multiply_adds(graph, (1, 3, height, width))
     configured = build(DetectConfig, load_section(params, "detect"), "detect")
+    learned = LearnedProposals(proposer, configured.learned_scales, configured.max_candidates)
+    width, height = learned.input_size
+    proposer_macs = multiply_adds(graph, (1, 3, height, width))
     windows = configured.max_candidates
     print(f"\nmultiply-adds (from the ONNX graphs): the patch model {patch_macs / 1e6:.2f} M a patch; the proposer "
           f"{proposer_macs / 1e6:.1f} M a frame ({width}x{height}); the learned detect path with {windows} windows "
@@ -347,8 +348,7 @@ def frame_costs(args, params: Path, model: str, detector, compiled: dict) -> Non
               f"{best_candidates / n * 1e3:>13.1f} {best_candidates / best:>6.0%}{mark}")
 
     config = configured
-    generator = (LearnedProposals(proposer, config.learned_scales, config.max_candidates)
-                 if config.proposals == "learned" else make_generator(config))
+    generator = learned if config.proposals == "learned" else make_generator(config)
     cost = min((detect_cost(scorer, generator, images, config) for _ in range(min(args.repeat, 3))),
                key=lambda c: c["total"])
     macs = {"candidates": proposer_macs if config.proposals == "learned" else 0,

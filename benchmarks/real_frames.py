@@ -715,24 +715,25 @@ def main(argv=None) -> int:
                 def record(name: str, seed: int, scorer, label: str, k=k, test_ids=test_ids, patches=patches,
                            generator=generator, fraction=fraction, n_labelled=len(labelled_ids),
                            variant_generators=variant_generators) -> None:
-                    """Score ``scorer`` on the fold's test patches and frames; keep and print its row."""
-                    result, detections = score(scorer, frames, labels, test_ids, patches, detect_config, ball_share,
-                                               not args.no_detect, generator, prelabel_threshold)
-                    if detections is not None:
-                        pooled.setdefault((name, seed, fraction), []).append((test_ids, detections))
-                    rows.append({"recipe": name, "fold": k, "seed": seed, "fraction": fraction,
-                                 "labelled_frames": n_labelled, **result})
-                    cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
-                    print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, {int(patches[1].sum())} "
-                          "balls]", flush=True)
-                    for variant, config in detect_variants.items() if not args.no_detect else ():
+                    """Score ``scorer`` on the fold's test patches and frames, with the configured detect
+                    settings and each --detect-variant's; keep and print its rows."""
+                    settings = [(name, detect_config, generator)]
+                    settings += [(f"{name} {v}", c, variant_generators[v])
+                                 for v, c in (() if args.no_detect else detect_variants.items())]
+                    for recipe, config, candidates in settings:
                         result, detections = score(scorer, frames, labels, test_ids, patches, config, ball_share,
-                                                   True, variant_generators[variant], prelabel_threshold)
-                        pooled.setdefault((f"{name} {variant}", seed, fraction), []).append((test_ids, detections))
-                        rows.append({"recipe": f"{name} {variant}", "fold": k, "seed": seed, "fraction": fraction,
+                                                   not args.no_detect, candidates, prelabel_threshold)
+                        if detections is not None:
+                            pooled.setdefault((recipe, seed, fraction), []).append((test_ids, detections))
+                        rows.append({"recipe": recipe, "fold": k, "seed": seed, "fraction": fraction,
                                      "labelled_frames": n_labelled, **result})
-                        cells = " ".join(f"{c} {result[c]:.3f}" for c in FRAME_METRICS)
-                        print(f"fold {k} {label} {variant}: {cells}", flush=True)
+                        if recipe == name:
+                            cells = " ".join(f"{c} {v:.3f}" for c, v in result.items())
+                            print(f"fold {k} {label}: {cells}  [{len(patches[1])} test patches, "
+                                  f"{int(patches[1].sum())} balls]", flush=True)
+                        else:
+                            cells = " ".join(f"{c} {result[c]:.3f}" for c in FRAME_METRICS)
+                            print(f"fold {k} {label} {recipe[len(name) + 1:]}: {cells}", flush=True)
 
                 if published is not None and fraction == fractions[-1]:
                     record("spqr published", 0, published, "spqr published (as it is)", fraction=math.nan,
