@@ -293,48 +293,47 @@ stages:
           cache: false
 
   finetune:
-    matrix:
-      init: ${finetune.inits}
-      seed: ${finetune.seeds}
-    desc: Fine-tune the detector from the ${item.init} initialisation, seed ${item.seed}, at every label fraction
-    cmd: >-
-      python -m pipeline finetune --init ${item.init} --seed ${item.seed} --splits data/splits
-      --pretext models/pretext --out models/finetuned/${item.init}-${item.seed}
-      --curves metrics/finetuned/${item.init}-${item.seed} --resume
-    deps:
-      - reports/params/check.json
-      - data/splits
-      - models/pretext
-      - pipeline/bookkeeping.py
-      - pipeline/checkpoints.py
-      - pipeline/finetune.py
-      - pipeline/imaging.py
-      - pipeline/kernels
-      - pipeline/models
-      - pipeline/numerics.py
-      - pipeline/optimizer.py
-      - pipeline/patchset.py
-      - pipeline/pretext
-      - pipeline/schema.py
-      - pipeline/store.py
-      - pipeline/study.py
-      - pipeline/training.py
-      - pipeline/windows.py
-      - pipeline/workers.py
-    params:
-      - train
-      - pretext.model
-      - finetune.label_fractions
-      - finetune.reg_weight
-      - finetune.ball_weight
-      - finetune.train
-    outs:
-      - models/finetuned/${item.init}-${item.seed}
-    plots:
-      - metrics/finetuned/${item.init}-${item.seed}:
-          cache: false
-          x: epoch
-          y: val_loss
+    foreach: ${finetune.inits}
+    do:
+      desc: Fine-tune the detector from the ${item} initialisation, every seed at every label fraction
+      cmd: >-
+        python -m pipeline finetune --init ${item} --splits data/splits
+        --pretext models/pretext --out models/finetuned/${item} --curves metrics/finetuned/${item} --resume
+      deps:
+        - reports/params/check.json
+        - data/splits
+        - models/pretext
+        - pipeline/bookkeeping.py
+        - pipeline/checkpoints.py
+        - pipeline/finetune.py
+        - pipeline/imaging.py
+        - pipeline/kernels
+        - pipeline/models
+        - pipeline/numerics.py
+        - pipeline/optimizer.py
+        - pipeline/patchset.py
+        - pipeline/pretext
+        - pipeline/schema.py
+        - pipeline/store.py
+        - pipeline/study.py
+        - pipeline/training.py
+        - pipeline/windows.py
+        - pipeline/workers.py
+      params:
+        - train
+        - pretext.model
+        - finetune.seeds
+        - finetune.label_fractions
+        - finetune.reg_weight
+        - finetune.ball_weight
+        - finetune.train
+      outs:
+        - models/finetuned/${item}
+      plots:
+        - metrics/finetuned/${item}:
+            cache: false
+            x: epoch
+            y: val_loss
 
   evaluate:
     desc: Every fine-tuned model on the test split (the paper's tables, intervals over seeds); best init by val loss

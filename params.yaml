@@ -118,7 +118,7 @@ maml:                    # meta-learning over deployment conditions -> models/pr
   device: auto
   threads: 2             # fixed, as train.threads (both cores of this machine: 40 iterations in ~20 s); 0 = every core
 
-finetune:                # one finetune@<init>-<seed> stage per pair
+finetune:                # one finetune@<init> stage per initialisation (every seed, every label fraction)
   inits: [random, colorization, edge, triplet, maml]   # random, or models/pretext/<name>.pt
   seeds: [0, 1, 2]
   label_fractions: [0.1, 1.0]    # nested subsets of the train split (label efficiency)

@@ -384,7 +384,7 @@ def pipeline_recipe(params_path: Path, data: PatchData, init: str, seed: int, pr
     fold's test frames are the test set), then its hard-negative rounds on the fold's training
     frames (``miner``)."""
     config, train_config, model_config = finetune_stage.load_config(params_path)
-    finetune_stage.finetune(tmp, init, seed, tmp / "models", tmp / "curves", config, train_config, model_config,
+    finetune_stage.finetune(tmp, init, [seed], tmp / "models", tmp / "curves", config, train_config, model_config,
                             pretext_dir=pretext_dir, progress=False, data=data, final=True, miner=miner)
     ckpt = load_checkpoint(tmp / "models" / f"{finetune_stage.FINAL}.pt")
     detector = BallDetector(ckpt.config)

@@ -1,10 +1,11 @@
-"""A fine-tuning stage's label fractions one after another (``finetune.workers: 1``, every thread of
-``train.threads`` on one run) against side by side (``--workers``, default 2: each run in its own
-process on a share of the threads), on the study's splits with params.yaml's settings: the
-wall-clock seconds of each, alternating, and whether both wrote the same bytes.
+"""A fine-tuning stage's runs (``--seeds`` x every label fraction) one after another
+(``finetune.workers: 1``, every thread of ``train.threads`` on one run) against side by side
+(``--workers``, default 2: each run in its own process on a share of the threads), on the
+study's splits with params.yaml's settings: the wall-clock seconds of each, alternating, and
+whether both wrote the same bytes.
 
     python benchmarks/side_by_side.py                    # after dvc repro: data/splits, ~3 min
-    python benchmarks/side_by_side.py --init edge --repeats 3
+    python benchmarks/side_by_side.py --init edge --seeds 0 1 2 --repeats 3   # a whole stage
 
 Run from the repository root (``--pretext`` holds the initialisations' checkpoints).
 """
@@ -36,7 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--pretext", type=Path, default=Path("models/pretext"))
     p.add_argument("--params", type=Path, default=Path("params.yaml"))
     p.add_argument("--init", default="random")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="default: %(default)s (a stage runs finetune.seeds)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--repeats", type=int, default=2, help="timed runs of each; the median counts")
     args = p.parse_args(argv)
@@ -45,8 +47,9 @@ def main(argv=None) -> int:
 
     config, train, model = load_config(args.params)
     data = load_splits(args.splits)
-    print(f"{args.splits}: {len(data)} patches; fractions {config.label_fractions}, {train.steps or train.epochs} "
-          f"{'steps' if train.steps else 'epochs'} each, train.threads {train.threads}, init {args.init}")
+    print(f"{args.splits}: {len(data)} patches; seeds {args.seeds}, fractions {config.label_fractions}, "
+          f"{train.steps or train.epochs} {'steps' if train.steps else 'epochs'} each, "
+          f"train.threads {train.threads}, init {args.init}")
     seconds: dict[int, list[float]] = {1: [], args.workers: []}
     outputs: dict[int, dict[str, bytes]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
             for workers in seconds:
                 root = Path(tmp) / f"{workers}-{repeat}"
                 started = time.perf_counter()
-                finetune(args.splits, args.init, args.seed, root / "models", root / "curves",
+                finetune(args.splits, args.init, args.seeds, root / "models", root / "curves",
                          replace(config, workers=workers), train, model, pretext_dir=args.pretext, progress=False,
                          data=data)
                 seconds[workers].append(time.perf_counter() - started)

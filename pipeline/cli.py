@@ -127,8 +127,8 @@ def _finetune(args: argparse.Namespace) -> None:
     from pipeline.finetune import finetune, load_config
 
     config, train, model = load_config(args.params)
-    runs = finetune(Path(args.splits), args.init, args.seed, Path(args.out), Path(args.curves), config, train, model,
-                    pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet)
+    runs = finetune(Path(args.splits), args.init, args.seeds or config.seeds, Path(args.out), Path(args.curves), config,
+                    train, model, pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet)
     _print_runs(runs)
 
 
@@ -149,7 +149,7 @@ def _final(args: argparse.Namespace) -> None:
         miner = store_miner(Path(args.frames), Path(args.labels), Path(args.splits) / "manifest.csv",
                             config.final_splits, stage_config(DetectConfig, args.params, "detect"),
                             stage_config(PatchesConfig, args.params, "patches"), config.hard_negatives)
-    runs = finetune(Path(args.splits), init, seed, Path(args.out), Path(args.curves), config, train, model,
+    runs = finetune(Path(args.splits), init, [seed], Path(args.out), Path(args.curves), config, train, model,
                     pretext_dir=Path(args.pretext), resume=args.resume, progress=not args.quiet, final=True,
                     miner=miner)
     _print_runs(runs)
@@ -474,12 +474,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(run=_adapt)
 
-    p = sub.add_parser("finetune", help="train the ball detector from one initialisation at every label fraction",
+    p = sub.add_parser("finetune", help="train the ball detector from one initialisation: every seed, label fraction",
                        description="Fine-tune the detector (BCE + x/y/r L1) on the train split from an "
                                    "initialisation (random, or models/pretext/<init>.pt) with the budget of "
-                                   "finetune.train; one model and curve per finetune.label_fractions entry.")
+                                   "finetune.train; one model and curve per seed of finetune.seeds and entry "
+                                   "of finetune.label_fractions.")
     p.add_argument("--init", required=True, help="random, or the name of a checkpoint in --pretext (e.g. edge, maml)")
-    p.add_argument("--seed", type=int, required=True, help="seed of the run (weights, data order, label subsets)")
+    p.add_argument("--seeds", type=int, nargs="+",
+                   help="seeds of the runs (weights, data order, label subsets; default: finetune.seeds)")
     p.add_argument("--splits", required=True, help="folder written by split")
     p.add_argument("--pretext", default="models/pretext", help="folder of the initialisations (default: %(default)s)")
     p.add_argument("--out", required=True, help="folder for <init>-<seed>-<fraction>.pt")

@@ -97,7 +97,7 @@ def evaluate(splits_dir: Path, models_dir: Path, runs: list[tuple[str, int, floa
     kinds = {s: np.array([kind_of[p] for p in part.patch_ids]) for s, part in parts.items()}
     if len(parts["test"]) == 0:
         raise InputError(splits_dir, "the test split is empty")
-    checkpoints = [Path(models_dir) / f"{init}-{seed}" / f"{run_name(init, seed, f)}.pt" for init, seed, f in runs]
+    checkpoints = [Path(models_dir) / init / f"{run_name(init, seed, f)}.pt" for init, seed, f in runs]
     missing = [str(p) for p in checkpoints if not p.is_file()]
     if missing:
         raise InputError(models_dir, f"{len(missing)} fine-tuned models are missing, e.g. {missing[:2]}; run the "

@@ -1,5 +1,6 @@
-"""Stage ``finetune@<init>-<seed>``: the ball detector trained on the labelled train split from
-one initialisation, for every labelled fraction of ``finetune.label_fractions``; with
+"""Stage ``finetune@<init>``: the ball detector trained on the labelled train split from one
+initialisation, for every seed of ``finetune.seeds`` and labelled fraction of
+``finetune.label_fractions``; with
 ``finetune.pseudo_labels`` the unlabelled pool's pseudo-labelled patches train beside them.
 
 Every initialisation gets the same detector, loss, training loop and budget; only the weights it
@@ -18,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -126,20 +128,23 @@ class FinetuneRun:
     hard_negatives: list[int] = field(default_factory=list)  # mined per round
 
 
-def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
-             train_config: TrainConfig, model_config: ModelConfig, pretext_dir: Path = Path("models/pretext"),
-             resume: bool = False, progress: bool = True, data: PatchData | None = None,
-             final: bool = False, miner: Miner | None = None) -> list[FinetuneRun]:
-    """Fine-tune from ``init`` with ``seed`` at every label fraction: ``out_dir/<run>.pt`` and
-    ``curves_dir/<run>.csv`` per fraction (``run_name``), ``config.workers`` fractions side by
-    side on the CPU (``pipeline.workers``: the same bytes as one after another). ``final``: one
-    model, ``final.pt``, on every patch of ``config.final_splits`` (the deployed model, after the
-    study chose the initialisation and seed), then ``config.hard_negatives.rounds`` rounds: the
-    model trained again from ``init`` on those patches plus every hard negative ``miner`` found
-    on the frames (``pipeline.hard_negatives``; needed when rounds > 0)."""
+def finetune(splits_dir: Path, init: str, seeds: Sequence[int], out_dir: Path, curves_dir: Path,
+             config: FinetuneConfig, train_config: TrainConfig, model_config: ModelConfig,
+             pretext_dir: Path = Path("models/pretext"), resume: bool = False, progress: bool = True,
+             data: PatchData | None = None, final: bool = False, miner: Miner | None = None) -> list[FinetuneRun]:
+    """Fine-tune from ``init`` with each of ``seeds`` at every label fraction: ``out_dir/<run>.pt``
+    and ``curves_dir/<run>.csv`` per run (``run_name``), ``config.workers`` runs side by side on
+    the CPU (``pipeline.workers``: the same bytes as one after another; one process start-up for
+    all of them). ``final``: one seed, one model, ``final.pt``, on every patch of
+    ``config.final_splits`` (the deployed model, after the study chose the initialisation and
+    seed), then ``config.hard_negatives.rounds`` rounds: the model trained again from ``init`` on
+    those patches plus every hard negative ``miner`` found on the frames
+    (``pipeline.hard_negatives``; needed when rounds > 0)."""
     rounds = config.hard_negatives.rounds if final else 0
     if rounds and miner is None:
         raise ValueError("finetune.hard_negatives.rounds > 0 needs a miner of the training frames")
+    if final and len(seeds) != 1:
+        raise ValueError(f"the final model has one seed, got {list(seeds)}")
     data = data if data is not None else load_splits(splits_dir)
     if data.size != model_config.patch_size:
         model_config = ModelConfig(**{**model_config.to_dict(), "patch_size": data.size})
@@ -154,28 +159,32 @@ def finetune(splits_dir: Path, init: str, seed: int, out_dir: Path, curves_dir: 
     for name, part in (("train", train), ("val", val)):
         if len(part) == 0 or len(np.unique(part.labels_np)) < 2:
             raise InputError(splits_dir, f"the {name} split needs ball and no-ball patches")
-    train_config = TrainConfig(**{**asdict(train_config), "seed": seed})
-    subsets = ({1.0: np.arange(len(train))} if final else nested_subsets(train.labels_np, config.label_fractions, seed))
+    runs = [(seed, fraction, index) for seed in seeds
+            for fraction, index in ({1.0: np.arange(len(train))} if final
+                                    else nested_subsets(train.labels_np, config.label_fractions, seed)).items()]
     workers = config.workers if device.type == "cpu" else 1
-    workers = min(workers, len(subsets))
-    run = partial(_fine_tune, init=init, seed=seed, val=val, n_pool=len(pool), out_dir=Path(out_dir),
+    workers = min(workers, len(runs))
+    run = partial(_fine_tune, init=init, train=train, pool=pool, val=val, out_dir=Path(out_dir),
                   curves_dir=Path(curves_dir), config=config, train_config=train_config,
                   threads=thread_share(train_config.threads, workers) if workers > 1 else train_config.threads,
                   model_config=model_config, pretext_dir=Path(pretext_dir), resume=resume, progress=progress,
                   rounds=rounds, miner=miner)
-    jobs = [(FINAL if final else run_name(init, seed, fraction), fraction, len(index),
-             train.subset(index).concat(pool), i % workers) for i, (fraction, index) in enumerate(subsets.items())]
+    jobs = [(FINAL if final else run_name(init, seed, fraction), seed, fraction, index, i % workers)
+            for i, (seed, fraction, index) in enumerate(runs)]
     return side_by_side(run, jobs, workers)
 
 
-def _fine_tune(name: str, fraction: float, n_labelled: int, train: PatchData, position: int, *, init: str, seed: int,
-               val: PatchData, n_pool: int, out_dir: Path, curves_dir: Path, config: FinetuneConfig,
-               train_config: TrainConfig, threads: int, model_config: ModelConfig, pretext_dir: Path, resume: bool,
-               progress: bool, rounds: int, miner: Miner | None) -> FinetuneRun:
-    """One run of :func:`finetune` (here or in a worker process): ``train`` holds its labelled
-    patches and the pool; ``threads`` replaces ``train.threads`` (a share when runs go side by
-    side) without entering the checkpoint."""
+def _fine_tune(name: str, seed: int, fraction: float, index: np.ndarray, position: int, *, init: str,
+               train: PatchData, pool: PatchData, val: PatchData, out_dir: Path, curves_dir: Path,
+               config: FinetuneConfig, train_config: TrainConfig, threads: int, model_config: ModelConfig,
+               pretext_dir: Path, resume: bool, progress: bool, rounds: int, miner: Miner | None) -> FinetuneRun:
+    """One run of :func:`finetune` (here or in a worker process): the labelled patches
+    ``train[index]`` and the pool, with ``seed``; ``threads`` replaces ``train.threads`` (a share
+    when runs go side by side) without entering the checkpoint."""
     started = time.perf_counter()
+    n_labelled, n_pool = len(index), len(pool)
+    train = train.subset(index).concat(pool)
+    train_config = TrainConfig(**{**asdict(train_config), "seed": seed})
     device = select_device(train_config.device)
     task = DetectionTask(reg_weight=config.reg_weight, ball_weight=config.ball_weight)
     run_config = replace(train_config, threads=threads)

@@ -53,30 +53,29 @@ def study(tmp_path_factory):
              PretrainConfig(task="edge", train=FAST), progress=False)
     config = FinetuneConfig(inits=["random", "edge"], seeds=[0, 1], label_fractions=[0.5, 1.0])
     for init in config.inits:
-        for seed in config.seeds:
-            finetune(splits, init, seed, root / "models" / f"{init}-{seed}", root / "curves" / f"{init}-{seed}",
-                     config, FAST, ModelConfig(), pretext_dir=root / "pretext", progress=False)
+        finetune(splits, init, config.seeds, root / "models" / init, root / "curves" / init,
+                 config, FAST, ModelConfig(), pretext_dir=root / "pretext", progress=False)
     return root, config
 
 
 def test_finetune_writes_a_model_and_curve_per_fraction(study):
     root, _ = study
-    ckpt = load_checkpoint(root / "models" / "edge-1" / "edge-1-0.5.pt")
+    ckpt = load_checkpoint(root / "models" / "edge" / "edge-1-0.5.pt")
     assert ckpt.kind == "detector" and ckpt.heads_state
     assert ckpt.extra["init"]["init"] == "edge" and ckpt.extra["init"]["transferred"] > 0
     assert ckpt.extra["seed"] == 1 and ckpt.extra["label_fraction"] == 0.5
-    full = load_checkpoint(root / "models" / "edge-1" / "edge-1-1.pt")
+    full = load_checkpoint(root / "models" / "edge" / "edge-1-1.pt")
     assert ckpt.extra["train_patches"] < full.extra["train_patches"]
-    assert (root / "curves" / "random-0" / "random-0-1.csv").read_text().startswith("epoch,")
+    assert (root / "curves" / "random" / "random-0-1.csv").read_text().startswith("epoch,")
 
 
 def test_the_final_model_learns_from_every_final_split(study, tmp_path):
     root, _ = study
     config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[0.5, 1.0])
-    [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
+    [run] = finetune(root / "splits", "random", [0], tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
                      progress=False, final=True)
     ckpt = load_checkpoint(tmp_path / "m" / "final.pt")
-    only_train = load_checkpoint(root / "models" / "random-0" / "random-0-1.pt").extra
+    only_train = load_checkpoint(root / "models" / "random" / "random-0-1.pt").extra
     assert run.name == "final" and ckpt.extra["splits"] == ["train", "val", "test"]
     assert only_train["splits"] == ["train"] and run.train_patches == 96 > only_train["train_patches"]
     assert FinetuneConfig(final_splits=["val", "test"]).validate()[0].startswith("final_splits: the train split")
@@ -97,9 +96,9 @@ def test_the_unlabelled_pool_is_pretrained_on_and_fine_tuned_on_only_with_pseudo
     labelled = counts["train"] + counts["val"] + counts["test"]
     for pseudo in (False, True):
         config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[0.5, 1.0], pseudo_labels=pseudo)
-        half, whole = finetune(splits, "random", 0, tmp_path / f"m{pseudo}", tmp_path / "c", config, FAST,
+        half, whole = finetune(splits, "random", [0], tmp_path / f"m{pseudo}", tmp_path / "c", config, FAST,
                                ModelConfig(), progress=False)
-        [final] = finetune(splits, "random", 0, tmp_path / f"f{pseudo}", tmp_path / "c", config, FAST,
+        [final] = finetune(splits, "random", [0], tmp_path / f"f{pseudo}", tmp_path / "c", config, FAST,
                            ModelConfig(), progress=False, final=True)
         added = counts["unlabelled"] if pseudo else 0  # the whole pool at every fraction
         assert whole.train_patches == counts["train"] + added and half.train_patches < whole.train_patches
@@ -120,7 +119,7 @@ def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):
         patches = np.full((5, 32, 32, 3), 40 * round_, np.uint8)
         return as_patch_data(patches, ["f"] * 5, round_)
 
-    [run] = finetune(root / "splits", "random", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
+    [run] = finetune(root / "splits", "random", [0], tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
                      progress=False, final=True, miner=miner)
     assert [s[:2] for s in seen] == [("BallDetector", 1), ("BallDetector", 2)]
     assert seen[0][2] != seen[1][2]  # each round trains a model afresh from the initialisation
@@ -131,7 +130,7 @@ def test_the_final_model_trains_on_each_rounds_hard_negatives(study, tmp_path):
     assert not list(tmp_path.glob(".m.*state*"))  # every round's resume state cleaned up
     # the study's runs never mine; the final one must be given the frames to mine
     with pytest.raises(ValueError, match="needs a miner"):
-        finetune(root / "splits", "random", 0, tmp_path / "m2", tmp_path / "c2", config, FAST, ModelConfig(),
+        finetune(root / "splits", "random", [0], tmp_path / "m2", tmp_path / "c2", config, FAST, ModelConfig(),
                  progress=False, final=True)
 
 
@@ -147,7 +146,7 @@ def test_chosen_run_reads_evaluates_choice(tmp_path):
 def test_a_missing_initialisation_names_its_stage(study, tmp_path):
     root, config = study
     with pytest.raises(InputError, match=r"maml\.pt: no checkpoint for initialisation 'maml'"):
-        finetune(root / "splits", "maml", 0, tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
+        finetune(root / "splits", "maml", [0], tmp_path / "m", tmp_path / "c", config, FAST, ModelConfig(),
                  pretext_dir=root / "pretext", progress=False)
 
 
@@ -185,12 +184,12 @@ def test_evaluate_command_on_a_labelled_image_folder(study, tmp_path):
         img[(xx - cx) ** 2 + (yy - cy) ** 2 < r * r] = 235
         (images / f"shot_{i}.png").write_bytes(imaging.encode_compressed(img, "png"))
         (labels / f"shot_{i}.txt").write_text(f"0 {cx / 320} {cy / 240} {2 * r / 320} {2 * r / 240}\n")
-    scores = evaluate_images(root / "models" / "edge-0" / "edge-0-1.pt", images, labels, PatchesConfig(),
+    scores = evaluate_images(root / "models" / "edge" / "edge-0-1.pt", images, labels, PatchesConfig(),
                              RefineConfig(), fmt="yolo")
     config = PatchesConfig()
     assert scores["frames"] == 2 and scores["protocol"]["balls"] == 2 * config.positives_per_ball
     assert scores["protocol"]["test_patches"] == 2 * (config.positives_per_ball + config.negatives_per_frame)
     assert 0 <= scores["f1"] <= 1 and "map_70_95" in scores and "per_condition" in scores
     with pytest.raises(InputError, match="holds yolo annotations, not coco"):
-        evaluate_images(root / "models" / "edge-0" / "edge-0-1.pt", images, labels, PatchesConfig(), RefineConfig(),
+        evaluate_images(root / "models" / "edge" / "edge-0-1.pt", images, labels, PatchesConfig(), RefineConfig(),
                         fmt="coco")

@@ -46,7 +46,7 @@ def _run(init: str, seed: int, fraction: float, f1: float) -> dict:
     scores["per_condition"] = {c: {"f1": f1 - 0.1 * k, "map_70_95": 0.3 + 0.01 * seed, "n": 6}
                                for k, c in enumerate(CONDITIONS)}
     return {"run": f"{init}-{seed}-{fraction:g}", "init": init, "seed": seed, "fraction": fraction,
-            "checkpoint": f"models/finetuned/{init}-{seed}/{init}-{seed}-{fraction:g}.pt", "best_epoch": 3,
+            "checkpoint": f"models/finetuned/{init}/{init}-{seed}-{fraction:g}.pt", "best_epoch": 3,
             "train_patches": 100, "val": {"loss": 0.2 - 0.01 * seed + (0.05 if init == "random" else 0)},
             "test": scores}
 

@@ -34,20 +34,22 @@ def test_thread_share_splits_the_budget_and_never_drops_to_zero():
     assert thread_share(1, 3) == 1
 
 
-def test_fractions_side_by_side_train_the_bytes_of_one_after_another(tmp_path):
-    """Two fractions in two one-thread processes against both in this process on two threads:
-    every checkpoint and curve equal byte for byte (the thread count does not enter the maths)."""
+def test_runs_side_by_side_train_the_bytes_of_one_after_another(tmp_path):
+    """Two seeds x two fractions, two runs after one another in each of two one-thread processes,
+    against all four in this process on two threads: every checkpoint and curve equal byte for
+    byte (the thread count does not enter the maths, nor does a process's earlier run)."""
     splits = synthetic_splits(tmp_path / "splits", n=96)
     train = TrainConfig(epochs=2, batch_size=16, max_batches_per_epoch=4, threads=2)
     outputs = {}
     for workers in (1, 2):
-        config = FinetuneConfig(inits=["random"], seeds=[0], label_fractions=[0.5, 1.0], workers=workers)
+        config = FinetuneConfig(inits=["random"], seeds=[0, 1], label_fractions=[0.5, 1.0], workers=workers)
         root = tmp_path / f"workers{workers}"
-        runs = finetune(splits, "random", 0, root / "models", root / "curves", config, train, ModelConfig(),
-                        pretext_dir=tmp_path, progress=False)
-        assert [r.fraction for r in runs] == [0.5, 1.0]
+        runs = finetune(splits, "random", config.seeds, root / "models", root / "curves", config, train,
+                        ModelConfig(), pretext_dir=tmp_path, progress=False)
+        assert [r.name for r in runs] == ["random-0-0.5", "random-0-1", "random-1-0.5", "random-1-1"]
         outputs[workers] = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-    assert sorted(map(str, outputs[1])) == ["curves/random-0-0.5.csv", "curves/random-0-1.csv",
-                                            "models/random-0-0.5.pt", "models/random-0-1.pt"]
+    assert sorted(map(str, outputs[1])) == [f"{kind}/random-{seed}-{fraction}.{ext}"
+                                            for kind, ext in (("curves", "csv"), ("models", "pt"))
+                                            for seed in (0, 1) for fraction in ("0.5", "1")]
     assert outputs[1] == outputs[2]
     assert not any(Path(tmp_path).glob("workers*/.models.*.state.pt"))  # training states cleaned up

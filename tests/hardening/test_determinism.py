@@ -74,7 +74,7 @@ def test_training_on_the_cpu_is_identical_in_two_processes(data_project: Path, t
         run(pipeline_cmd("pretrain", "--task", "edge", "--splits", "data/splits", "--out", f"{name}/edge.pt",
                          "--metrics", f"{name}/edge.csv", "--figure", f"{name}/edge.png", "--live",
                          f"{name}/live", "--device", "cpu"), repo)
-        run(pipeline_cmd("finetune", "--init", "random", "--seed", "0", "--splits", "data/splits",
+        run(pipeline_cmd("finetune", "--init", "random", "--seeds", "0", "--splits", "data/splits",
                          "--pretext", f"{name}", "--out", f"{name}/finetuned", "--curves", f"{name}/curves"), repo)
     a, b = repo / "a", repo / "b"
     assert_same(load(a / "edge.pt"), load(b / "edge.pt"))
